@@ -1,0 +1,154 @@
+"""The math that is the same on every backend, written once against the array API.
+
+Every function takes arrays of one namespace (NumPy, JAX or torch) and calls only that
+namespace's own functions, so each backend's autodiff sees through it.
+
+Names (paper symbol -> plain words):
+- ``theta``: the skill-conditioned policy's flat parameter vector (``policy``);
+- ``l``: the side of the skill cube ``[-l/2, l/2]^d`` (``skill_side``);
+- ``eta``: latent-variable model ``p_eta(z_n | a)`` (``latent_model``);
+- ``alpha``: abstraction distribution ``p_alpha(z_n | s_n)`` (``abstraction``);
+- ``phi``: variational posterior ``q_phi(z | z_n)`` (``posterior``);
+- ``gamma``: KL critic ``Q_gamma^KL(a)`` (``kl_critic``).
+
+The reward of a skillset (paper Eq. 6 with Eq. 14, keeping ``H(Z | l)``) is
+``R = H(Z|l) + E[log q(z | z_n ~ p_eta(.|a))] - E[Q_KL(a)]``; the reward functions' objective
+(Eq. 7) is ``J = E[log q(z | z_n)] - E_replay[KL(p_eta(.|a) || p_alpha(.|s_n))]``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+from array_api_compat import array_namespace
+
+LOG_2PI = math.log(2.0 * math.pi)
+LOG_STD_MIN = -9.0
+LOG_STD_MAX = 2.0
+
+Array = Any
+MLPParams = Sequence[tuple[Array, Array]]
+
+
+def gaussian_log_prob(x: Array, mean: Array, log_std: Array) -> Array:
+    """Log-density of a diagonal Gaussian, summed over the last axis."""
+    xp = array_namespace(x, mean, log_std)
+    z = (x - mean) * xp.exp(-log_std)
+    return xp.sum(-0.5 * z * z - log_std - 0.5 * LOG_2PI, axis=-1)
+
+
+def gaussian_kl(mean_p: Array, log_std_p: Array, mean_q: Array, log_std_q: Array) -> Array:
+    """Closed-form ``KL(N_p || N_q)`` of two diagonal Gaussians, summed over the last axis."""
+    xp = array_namespace(mean_p, log_std_p, mean_q, log_std_q)
+    ratio = xp.exp(2.0 * (log_std_p - log_std_q))
+    diff = (mean_p - mean_q) * xp.exp(-log_std_q)
+    return xp.sum(0.5 * (ratio + diff * diff - 1.0) - (log_std_p - log_std_q), axis=-1)
+
+
+def gaussian_kl_one_sample(
+    sample: Array, mean_p: Array, log_std_p: Array, mean_q: Array, log_std_q: Array
+) -> Array:
+    """Eq. 7's one-sample estimate ``log p(z_n) - log q(z_n)`` with ``z_n ~ p``."""
+    return gaussian_log_prob(sample, mean_p, log_std_p) - gaussian_log_prob(
+        sample, mean_q, log_std_q
+    )
+
+
+def skill_entropy(skill_dim: int, side: Array) -> Array:
+    """``H(Z | l) = d log l`` of the uniform skill cube of side ``l``."""
+    xp = array_namespace(side)
+    return skill_dim * xp.log(side)
+
+
+def skill_log_prob(unit_log_prob: Array, skill_dim: int, side: Array) -> Array:
+    """``log q(z)`` from the log-density of ``u = z / l`` (the networks' normalised skill)."""
+    return unit_log_prob - skill_entropy(skill_dim, side)
+
+
+def reward(h_z: Array, mean_log_q: Array, mean_kl: Array) -> Array:
+    """The reward of a skillset, Eq. 6 / Eq. 14 with ``H(Z|l)`` kept."""
+    return h_z + mean_log_q - mean_kl
+
+
+def reward_function_objective(mean_log_q: Array, mean_replay_kl: Array) -> Array:
+    """Eq. 7: what the latent model, abstraction and posterior maximise."""
+    return mean_log_q - mean_replay_kl
+
+
+def mlp_apply(params: MLPParams, x: Array, activation: str = "elu") -> Array:
+    """A dense network: ``(W, b)`` layers, ``activation`` between them, linear output."""
+    xp = array_namespace(x)
+    h = x
+    for index, (weight, bias) in enumerate(params):
+        h = h @ weight + bias
+        if index < len(params) - 1:
+            h = _activate(xp, h, activation)
+    return h
+
+
+def _activate(xp: Any, h: Array, activation: str) -> Array:
+    if activation == "tanh":
+        return xp.tanh(h)
+    if activation == "relu":
+        return xp.maximum(h, 0.0)
+    if activation == "elu":
+        return xp.where(h > 0, h, xp.exp(xp.minimum(h, 0.0)) - 1.0)
+    raise ValueError(f"unknown activation {activation!r}")
+
+
+def gaussian_head(out: Array) -> tuple[Array, Array]:
+    """Split a network output into a mean and a clipped log std (halves of the last axis)."""
+    xp = array_namespace(out)
+    half = out.shape[-1] // 2
+    return out[..., :half], xp.clip(out[..., half:], LOG_STD_MIN, LOG_STD_MAX)
+
+
+def layer_shapes(sizes: Sequence[int]) -> list[tuple[tuple[int, int], tuple[int]]]:
+    """Shapes of ``(W, b)`` for a dense network with layer widths ``sizes``."""
+    return [((n_in, n_out), (n_out,)) for n_in, n_out in zip(sizes[:-1], sizes[1:])]
+
+
+def count_parameters(sizes: Sequence[int]) -> int:
+    """Number of scalars in a dense network with layer widths ``sizes``."""
+    return sum(n_in * n_out + n_out for n_in, n_out in zip(sizes[:-1], sizes[1:]))
+
+
+def unflatten(theta: Array, sizes: Sequence[int]) -> list[tuple[Array, Array]]:
+    """Cut a flat parameter vector (last axis) into ``(W, b)`` layers of a dense network."""
+    xp = array_namespace(theta)
+    layers, start = [], 0
+    lead = theta.shape[:-1]
+    for w_shape, b_shape in layer_shapes(sizes):
+        n_w = w_shape[0] * w_shape[1]
+        weight = xp.reshape(theta[..., start : start + n_w], (*lead, *w_shape))
+        start += n_w
+        bias = theta[..., start : start + b_shape[0]]
+        start += b_shape[0]
+        layers.append((weight, bias))
+    return layers
+
+
+def policy_actions(
+    theta: Array,
+    sizes: Sequence[int],
+    s0: Array,
+    z: Array,
+    action_low: Array,
+    action_high: Array,
+    activation: str = "tanh",
+) -> Array:
+    """The greedy open-loop action ``a = pi(s0, z; theta)``, squashed into its bounds.
+
+    ``theta`` is flat, ``z`` is ``[batch, d]`` (raw skills, so the skill side ``l`` matters),
+    ``s0`` is ``[obs_dim]``; returns ``[batch, action_dim]``.
+    """
+    xp = array_namespace(theta, z)
+    batch = z.shape[0]
+    s0_batch = xp.broadcast_to(xp.reshape(s0, (1, s0.shape[-1])), (batch, s0.shape[-1]))
+    x = xp.concat([s0_batch, z], axis=-1)
+    out = mlp_apply(unflatten(theta, sizes), x, activation)
+    mid = 0.5 * (action_high + action_low)
+    half = 0.5 * (action_high - action_low)
+    return xp.clip(mid + half * xp.tanh(out), action_low, action_high)

@@ -1,0 +1,20 @@
+"""The JAX backend: parameter pytrees, ``jax.vmap`` over parameter-specific copies, optax."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from backends.jax.learner import train as _train
+from opeb_cli.config import Config
+
+
+class JaxBackend:
+    """The JAX implementation of the :class:`backends.protocol.Backend` protocol."""
+
+    name = "jax"
+
+    def train(self, config: Config, hooks: Any) -> dict[str, Any]:
+        return _train(config, hooks)
+
+
+BACKEND = JaxBackend()

@@ -1,0 +1,236 @@
+"""The JAX backend's host loop: phase 1 (execute skills) and phase 2 (one jitted update), repeated.
+
+Phase 1 samples ``skills_per_phase`` skills, takes the policy's greedy actions, checks them, runs
+them in the environment (its pure function, jitted on the device) and stores ``(s0, a, s_n)``.
+Before the update it also measures the KL on those fresh on-policy transitions and the KL
+critic's prediction for the same actions, the honest check of the critic. Phase 2 is the
+estimator's jitted update. Metrics, quick independent evaluations and checkpoints go through the
+hooks the CLI hands in.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from backends import core
+from backends.core import count_parameters
+from backends.jax import networks, objective, pathwise, replay
+from backends.jax.networks import CANDIDATE_FEATURES
+from backends.protocol import TrainingHooks
+from environments import Environment, NonFiniteActionError, get_environment
+from opeb_cli.config import Config, policy_sizes
+
+
+class NonFiniteTrainingError(FloatingPointError):
+    """A loss, parameter or environment output became NaN or infinite."""
+
+
+def make_problem(config: Config, env: Environment) -> objective.Problem:
+    return objective.Problem(
+        policy_sizes=tuple(policy_sizes(config, env.obs_dim, env.skill_dim, env.action_dim)),
+        policy_activation=config.policy.activation,
+        reward_activation=config.reward.activation,
+        skill_dim=env.skill_dim,
+        s0=tuple(env.s0),
+        action_low=tuple(float(x) for x in env.action_low),
+        action_high=tuple(float(x) for x in env.action_high),
+        kl_pessimism=config.reward.kl_pessimism,
+        kl_estimator=config.reward.kl_estimator,
+        replay_recent=config.interaction.skills_per_phase,
+        replay_recent_fraction=config.interaction.recent_fraction,
+    )
+
+
+def _noise(env: Environment, key: jax.Array, batch: int) -> dict[str, jax.Array]:
+    """The environment's declared noise, drawn with a JAX key."""
+    out = {}
+    for (name, spec), k in zip(env.noise.items(), jax.random.split(key, len(env.noise))):
+        shape = (batch, *spec.shape)
+        if spec.kind == "normal":
+            out[name] = jax.random.normal(k, shape)
+        elif spec.kind == "uniform":
+            out[name] = jax.random.uniform(k, shape)
+        else:
+            out[name] = jax.random.randint(k, shape, 0, spec.high)
+    return out
+
+
+def state_to_arrays(state: dict) -> dict[str, np.ndarray]:
+    """The learner state as the checkpoint's flat named arrays."""
+    arrays = {
+        "policy.theta": np.asarray(state["theta"]),
+        "skill_side.log_side": np.asarray(state["log_side"]),
+        "reward.obs_mean": np.asarray(state["obs_stats"][0]),
+        "reward.obs_std": np.asarray(state["obs_stats"][1]),
+    }
+    for name, layers in state["nets"].items():
+        for index, (weight, bias) in enumerate(layers):
+            arrays[f"reward.{name}.{index}.weight"] = np.asarray(weight)
+            arrays[f"reward.{name}.{index}.bias"] = np.asarray(bias)
+    for name in ("s0", "a", "s_n", "size", "cursor"):
+        arrays[f"replay.{name}"] = np.asarray(state["replay"][name])
+    return arrays
+
+
+class Learner:
+    """One OPEB training run with the JAX backend."""
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        self.env = get_environment(config.env)
+        self.problem = make_problem(config, self.env)
+        if config.estimator == "pathwise":
+            self.update, init_opt = pathwise.make_update(self.problem, config)
+        else:
+            from backends.jax import per_parameter
+
+            self.update, init_opt = per_parameter.make_update(self.problem, config)
+        self.key = jax.random.PRNGKey(config.seed)
+        self.counters = {
+            "updates": 0,
+            "skills_executed": 0,
+            "primitive_steps": 0,
+            "train_seconds": 0.0,
+        }
+        self.state = self._initial_state(init_opt)
+        self._act = jax.jit(self._act_fn)
+        self._execute = jax.jit(self.env.execute)
+        self._store_and_measure = jax.jit(self._store_and_measure_fn)
+
+    @property
+    def n_theta(self) -> int:
+        return count_parameters(self.problem.policy_sizes)
+
+    def _next_key(self) -> jax.Array:
+        self.key, key = jax.random.split(self.key)
+        return key
+
+    def _initial_state(self, init_opt) -> dict:
+        config, env = self.config, self.env
+        k_policy, k_nets = jax.random.split(self._next_key())
+        layers = networks.init_mlp(
+            k_policy, list(self.problem.policy_sizes), config.policy.init_scale
+        )
+        theta = jnp.concatenate([jnp.concatenate([w.ravel(), b]) for w, b in layers])
+        nets = networks.init_reward_networks(
+            k_nets,
+            env.action_dim,
+            env.obs_dim,
+            env.skill_dim,
+            config.reward.latent_dim,
+            config.reward.hidden,
+            config.reward.kl_critics,
+        )
+        log_side = jnp.asarray(np.log(config.skill_side.initial), jnp.float32)
+        capacity = config.interaction.replay_capacity
+        return {
+            "theta": theta,
+            "log_side": log_side,
+            "nets": nets,
+            "replay": replay.empty(capacity, env.obs_dim, env.action_dim),
+            "obs_stats": (jnp.zeros(env.obs_dim), jnp.ones(env.obs_dim)),
+            **init_opt(nets, theta, log_side),
+        }
+
+    def _act_fn(self, theta, log_side, key):
+        u = jax.random.uniform(key, (self.config.interaction.skills_per_phase, self.env.skill_dim))
+        return self.problem.actions(theta, jnp.exp(log_side) * (u - 0.5))
+
+    def _store_and_measure_fn(self, state, a, s_n):
+        cand = jnp.zeros((CANDIDATE_FEATURES,))
+        mean_p, log_std_p = objective.latent_of_actions(self.problem, state["nets"], a, cand)
+        mean_q, log_std_q = objective.latent_of_states(
+            self.problem, state["nets"], s_n, state["obs_stats"], cand
+        )
+        measured = core.gaussian_kl(mean_p, log_std_p, mean_q, log_std_q)
+        predicted = objective.kl_critic_values(self.problem, state["nets"]["kl_critic"], a, cand)
+        s0 = jnp.broadcast_to(jnp.asarray(self.env.s0, jnp.float32), s_n.shape)
+        buffer = replay.add(state["replay"], s0, a, s_n)
+        return {**state, "replay": buffer}, {
+            "kl_onpolicy_measured": jnp.mean(measured),
+            "kl_onpolicy_predicted": jnp.mean(predicted),
+        }
+
+    def interact(self) -> dict[str, float]:
+        """Phase 1: execute one batch of skills greedily and store the transitions."""
+        a = self._act(self.state["theta"], self.state["log_side"], self._next_key())
+        a_host = np.asarray(a)
+        try:
+            self.env.validate_actions(a_host)
+        except NonFiniteActionError as error:
+            raise NonFiniteTrainingError(
+                f"update {self.counters['updates']}: the policy's actions are not finite ({error})"
+            ) from None
+        noise = _noise(self.env, self._next_key(), a.shape[0])
+        s_n, _ = self._execute(a, noise)
+        if not bool(jnp.all(jnp.isfinite(s_n))):
+            raise NonFiniteTrainingError(
+                f"update {self.counters['updates']}: {self.env.name} returned non-finite s_n"
+            )
+        if self.counters["skills_executed"] == 0:
+            mean = jnp.mean(s_n, axis=0)
+            std = jnp.maximum(jnp.std(s_n, axis=0), 1e-2)
+            self.state = {**self.state, "obs_stats": (mean, std)}
+        self.state, measured = self._store_and_measure(self.state, a, s_n)
+        self.counters["skills_executed"] += int(a.shape[0])
+        self.counters["primitive_steps"] += int(a.shape[0]) * self.env.n_steps
+        return {name: float(value) for name, value in measured.items()}
+
+    def step(self) -> dict[str, float]:
+        """One interaction phase and one update; returns that update's metrics."""
+        started = time.perf_counter()
+        measured = self.interact()
+        self.state, metrics = self.update(self.state, self._next_key())
+        metrics = {name: float(value) for name, value in metrics.items()}
+        for name, value in metrics.items():
+            if not np.isfinite(value):
+                raise NonFiniteTrainingError(
+                    f"update {self.counters['updates'] + 1}: {name} became {value}"
+                )
+        self.counters["updates"] += 1
+        elapsed = time.perf_counter() - started
+        self.counters["train_seconds"] += elapsed
+        return {
+            **measured,
+            **metrics,
+            "skill_side": float(np.exp(self.state["log_side"])),
+            "updates_per_second": 1.0 / max(elapsed, 1e-9),
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return state_to_arrays(self.state)
+
+
+def train(config: Config, hooks: TrainingHooks) -> dict[str, Any]:
+    """Train until the update budget is spent or the hooks ask to stop."""
+    learner = Learner(config)
+    log = config.logging
+    started = time.perf_counter()
+    while learner.counters["updates"] < config.budget.updates:
+        metrics = learner.step()
+        done = learner.counters["updates"]
+        record: dict[str, Any] = {}
+        if done % log.quick_eval_every == 0:
+            quick = hooks.quick_eval(learner.arrays())
+            record.update(quick)
+        if done % log.log_every == 0 or record or done == config.budget.updates:
+            hooks.record(
+                {
+                    **learner.counters,
+                    "wall_seconds": time.perf_counter() - started,
+                    "n_theta": learner.n_theta,
+                    **metrics,
+                    **record,
+                }
+            )
+        if done % log.checkpoint_every == 0:
+            hooks.checkpoint(learner.arrays(), dict(learner.counters))
+        if hooks.should_stop():
+            break
+    hooks.checkpoint(learner.arrays(), dict(learner.counters))
+    return dict(learner.counters)

@@ -1,0 +1,69 @@
+"""Parameter pytrees for the JAX backend: dense networks as lists of ``(W, b)`` and their init.
+
+The forward passes are the shared ones of :mod:`backends.core`; this module only builds the
+arrays. Every reward network takes, after its own input, ``CANDIDATE_FEATURES`` extra inputs that
+describe the candidate skillset it scores (the normalised perturbation of the one parameter a
+parameter-specific copy owns); the shared networks always see zeros there, so each copy can start
+as an exact copy of them.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from backends.core import layer_shapes
+
+CANDIDATE_FEATURES = 1
+
+Layers = list[tuple[jax.Array, jax.Array]]
+
+
+def init_mlp(key: jax.Array, sizes: list[int], out_scale: float = 1.0) -> Layers:
+    """LeCun-normal weights, zero biases; the output layer scaled by ``out_scale``."""
+    layers = []
+    shapes = layer_shapes(sizes)
+    keys = jax.random.split(key, len(shapes))
+    for index, (layer_key, (w_shape, b_shape)) in enumerate(zip(keys, shapes)):
+        scale = 1.0 / jnp.sqrt(w_shape[0])
+        if index == len(shapes) - 1:
+            scale = scale * out_scale
+        layers.append(
+            (scale * jax.random.normal(layer_key, w_shape), jnp.zeros(b_shape, jnp.float32))
+        )
+    return layers
+
+
+def init_reward_networks(
+    key: jax.Array,
+    action_dim: int,
+    obs_dim: int,
+    skill_dim: int,
+    latent_dim: int,
+    hidden: list[int],
+    kl_critics: int,
+) -> dict:
+    """The four reward networks: latent model, abstraction, posterior, KL-critic ensemble."""
+    k_eta, k_alpha, k_phi, k_gamma = jax.random.split(key, 4)
+    c = CANDIDATE_FEATURES
+    kl_keys = jax.random.split(k_gamma, kl_critics)
+    return {
+        "latent_model": _zero_candidate_rows(
+            init_mlp(k_eta, [action_dim + c, *hidden, 2 * latent_dim], 0.5), c
+        ),
+        "abstraction": _zero_candidate_rows(
+            init_mlp(k_alpha, [obs_dim + c, *hidden, 2 * latent_dim], 0.5), c
+        ),
+        "posterior": _zero_candidate_rows(
+            init_mlp(k_phi, [latent_dim + c, *hidden, 2 * skill_dim], 0.5), c
+        ),
+        "kl_critic": jax.vmap(
+            lambda k: _zero_candidate_rows(init_mlp(k, [action_dim + c, *hidden, 1], 0.1), c)
+        )(kl_keys),
+    }
+
+
+def _zero_candidate_rows(layers: Layers, candidate_features: int) -> Layers:
+    weight, bias = layers[0]
+    weight = weight.at[-candidate_features:].set(0.0)
+    return [(weight, bias), *layers[1:]]

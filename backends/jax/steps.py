@@ -1,0 +1,124 @@
+"""Single optimisation steps shared by both estimators: the reward functions and the KL critic.
+
+Each step takes one set of reward networks (shared, or one parameter-specific copy) and is
+written for one copy, so the per-parameter estimator simply ``jax.vmap``s it over the copies.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from backends.jax import objective
+from backends.jax.networks import CANDIDATE_FEATURES
+from backends.jax.objective import Problem
+
+REWARD_NETS = ("latent_model", "abstraction", "posterior")
+
+
+def split_nets(nets: dict) -> tuple[dict, dict]:
+    """``(latent model, abstraction, posterior)`` and the KL-critic ensemble, separately."""
+    return {name: nets[name] for name in REWARD_NETS}, nets["kl_critic"]
+
+
+def reward_function_step(
+    problem: Problem,
+    optimiser: optax.GradientTransformation,
+    kl_optimiser: optax.GradientTransformation,
+    nets: dict,
+    opt_state: tuple,
+    key: jax.Array,
+    theta: jax.Array,
+    log_side: jax.Array,
+    buffer: dict,
+    obs_stats: tuple,
+    cand: jax.Array,
+    batch: int,
+    latent_dim: int,
+    skill_dim: int,
+):
+    """One Adam step of Eq. 7 on the reward networks and one of the KL critics' regression."""
+    k_u, k_e, k_r, k_n, k_kr, k_kn = jax.random.split(key, 6)
+    u = jax.random.uniform(k_u, (batch, skill_dim)) - 0.5
+    latent_noise = jax.random.normal(k_e, (batch, latent_dim))
+    a_r, s_r = problem.draw_replay(buffer, k_r, (batch,))
+    kl_noise = jax.random.normal(k_n, (batch, latent_dim))
+    reward_opt, kl_opt = opt_state
+    trainable, kl_layers = split_nets(nets)
+
+    def loss(params):
+        full = {**params, "kl_critic": kl_layers}
+        return objective.reward_function_loss(
+            problem, full, theta, log_side, u, latent_noise, a_r, s_r, obs_stats, kl_noise, cand
+        )
+
+    (neg_j, terms), grads = jax.value_and_grad(loss, has_aux=True)(trainable)
+    updates, reward_opt = optimiser.update(grads, reward_opt, trainable)
+    trainable = optax.apply_updates(trainable, updates)
+
+    members = jax.tree_util.tree_leaves(kl_layers)[0].shape[0]
+    a_rk, s_rk = problem.draw_replay(buffer, k_kr, (members, batch))
+    kl_noise_k = jax.random.normal(k_kn, (members, batch, latent_dim))
+    frozen = jax.lax.stop_gradient({**trainable, "kl_critic": kl_layers})
+    (kl_loss, kl_target), kl_grads = jax.value_and_grad(
+        lambda layers: objective.kl_critic_loss(
+            problem, layers, frozen, a_rk, s_rk, obs_stats, kl_noise_k, cand
+        ),
+        has_aux=True,
+    )(kl_layers)
+    kl_updates, kl_opt = kl_optimiser.update(kl_grads, kl_opt, kl_layers)
+    kl_layers = optax.apply_updates(kl_layers, kl_updates)
+    metrics = {
+        "objective": -neg_j,
+        "log_q_train": terms["log_q"],
+        "kl_replay": terms["kl_replay"],
+        "kl_critic_loss": kl_loss,
+        "kl_critic_target": kl_target,
+    }
+    return {**trainable, "kl_critic": kl_layers}, (reward_opt, kl_opt), metrics
+
+
+def make_reward_round(problem: Problem, config, optimiser, kl_optimiser, n_steps: int):
+    """``n_steps`` reward-function steps of the shared networks at the current skillset."""
+    cand = jnp.zeros((CANDIDATE_FEATURES,))
+
+    def reward_round(state: dict, key: jax.Array):
+        def inner(carry, step_key):
+            nets, opt_state = carry
+            nets, opt_state, metrics = reward_function_step(
+                problem,
+                optimiser,
+                kl_optimiser,
+                nets,
+                opt_state,
+                step_key,
+                state["theta"],
+                state["log_side"],
+                state["replay"],
+                state["obs_stats"],
+                cand,
+                config.reward.batch,
+                config.reward.latent_dim,
+                problem.skill_dim,
+            )
+            return (nets, opt_state), metrics
+
+        (nets, opt_state), metrics = jax.lax.scan(
+            inner, (state["nets"], state["reward_opt"]), jax.random.split(key, n_steps)
+        )
+        return {**state, "nets": nets, "reward_opt": opt_state}, mean_metrics(metrics)
+
+    return reward_round
+
+
+def init_reward_opt_state(
+    optimiser: optax.GradientTransformation, kl_optimiser: optax.GradientTransformation, nets: dict
+) -> tuple:
+    trainable, kl_layers = split_nets(nets)
+    return optimiser.init(trainable), kl_optimiser.init(kl_layers)
+
+
+def mean_metrics(metrics: dict) -> dict:
+    """Average a scan's stacked metrics over its steps."""
+    return {name: jnp.mean(value) for name, value in metrics.items()}

@@ -1,0 +1,238 @@
+"""The ``opeb`` command line: train, eval, viz, presets and envs.
+
+Bad input anywhere (unknown environment, preset, backend or config key, a wrong type or an
+out-of-range value, a missing or foreign checkpoint) ends in one line on stderr and exit code 2,
+handled once in :class:`_Group`. Backends, JAX and the plotting code are imported only inside the
+commands that need them, so ``opeb --help``, ``opeb presets list`` and ``opeb envs list`` work
+with neither JAX nor torch installed.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+import yaml
+from pydantic import ValidationError
+from rich.console import Console
+from rich.table import Table
+from typer.core import TyperGroup
+
+import backends
+import environments
+import presets
+from backends.core import count_parameters
+from opeb_cli.checkpoint import Checkpoint, CheckpointError, load_checkpoint
+from opeb_cli.config import policy_sizes
+from opeb_cli.resolve import ConfigError, describe_validation_error, resolve_config
+from opeb_cli.skillset import Skillset
+from opeb_cli.training import (
+    RunDirError,
+    default_run_dir,
+    jsonable,
+    latest_checkpoint,
+    run_training,
+    runs_root,
+)
+
+USER_ERRORS = (
+    ConfigError,
+    CheckpointError,
+    RunDirError,
+    backends.BackendUnavailableError,
+    environments.UnknownEnvironmentError,
+    presets.UnknownPresetError,
+)
+
+
+class _Group(TyperGroup):
+    """The root command group: turns the user's mistakes into one line and exit code 2."""
+
+    def invoke(self, ctx: Any) -> Any:
+        try:
+            return super().invoke(ctx)
+        except USER_ERRORS as error:
+            typer.echo(f"error: {error}", err=True)
+            raise typer.Exit(2) from None
+
+
+app = typer.Typer(
+    cls=_Group,
+    help="Off-Policy Empowerment Bandits: learn skills with high empowerment from replay.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_show_locals=False,
+)
+presets_app = typer.Typer(help="The shipped presets.", no_args_is_help=True)
+envs_app = typer.Typer(help="The registered environments.", no_args_is_help=True)
+viz_app = typer.Typer(help="Figures of a trained skillset.", no_args_is_help=True)
+app.add_typer(presets_app, name="presets")
+app.add_typer(envs_app, name="envs")
+app.add_typer(viz_app, name="viz")
+
+
+@app.command()
+def train(
+    env: Annotated[str | None, typer.Option(help="Environment (opeb envs list).")] = None,
+    backend: Annotated[str | None, typer.Option(help="jax or torch.")] = None,
+    preset: Annotated[
+        str | None, typer.Option(help="Preset (opeb presets list); default: the env's own.")
+    ] = None,
+    config_file: Annotated[
+        Path | None, typer.Option("--config", help="YAML file of config keys.")
+    ] = None,
+    sets: Annotated[
+        list[str] | None,
+        typer.Option("--set", metavar="KEY.PATH=VALUE", help="Override one key (repeatable)."),
+    ] = None,
+    seed: Annotated[int | None, typer.Option(help="Training seed.")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Run folder; default: runs/<env>-<estimator>-<time>.")
+    ] = None,
+) -> None:
+    """Train a skillset; writes config.yaml, metrics.jsonl and run.ckpt into the run folder."""
+    config = resolve_config(env, preset, config_file, sets or [], seed, backend)
+    learner = backends.get_backend(config.backend)
+    run_training(config, learner, out if out is not None else default_run_dir(config), Console())
+
+
+@app.command("eval")
+def evaluate(
+    checkpoint: Annotated[Path, typer.Argument(help="run.ckpt, or the run folder holding it.")],
+    samples: Annotated[int, typer.Option(min=20, help="Fresh skills to score.")] = 50000,
+    seed: Annotated[int, typer.Option(help="Evaluation seed (independent of training).")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    dump: Annotated[Path | None, typer.Option(help="Also write the samples to this .npz.")] = None,
+) -> None:
+    """Measure I^V(Z; S_n) in nats with a fresh posterior (docs/evaluation.md); writes eval.json."""
+    from opeb_cli import evaluation
+
+    ckpt, skillset, path = _open_skillset(checkpoint)
+    result = evaluation.evaluate_skillset(skillset, samples, seed)
+    counters = ckpt.counters
+    report = jsonable({
+        "nats": result.nats,
+        "stderr": result.stderr,
+        "exp_nats": result.exp_nats,
+        "h_z": result.h_z,
+        "h_z_given_sn": result.h_z_given_sn,
+        "skills_executed": counters.get("skills_executed"),
+        "primitive_steps": counters.get("primitive_steps"),
+        "train_seconds": counters.get("train_seconds"),
+        "backend": ckpt.meta.get("backend"),
+        "env": skillset.env.name,
+        "seed": seed,
+        "samples": result.samples,
+        "checkpoint": str(path),
+    })
+    try:
+        (path.parent / "eval.json").write_text(json.dumps(report, indent=2) + "\n", "utf-8")
+    except OSError as error:
+        typer.echo(f"note: eval.json not written ({error.strerror})", err=True)
+    if dump is not None:
+        evaluation.write_samples(dump, evaluation.collect_samples(skillset, samples, seed))
+    if as_json:
+        typer.echo(json.dumps(report))
+        return
+    table = Table(title=f"I^V(Z; S_n) of {path}", show_header=False)
+    rows = [
+        ("I^V (nats)", f"{result.nats:.3f} ± {result.stderr:.3f}"),
+        ("exp(I^V) (skills told apart)", f"{result.exp_nats:.1f}"),
+        ("H(Z) (nats)", f"{result.h_z:.3f}"),
+        ("H(Z | S_n) (nats)", f"{result.h_z_given_sn:.3f}"),
+        ("skills executed in training", _number(report["skills_executed"])),
+        ("primitive steps in training", _number(report["primitive_steps"])),
+        ("training wall time", _seconds(report["train_seconds"])),
+        ("backend", str(report["backend"])),
+        ("environment", report["env"]),
+        ("evaluation seed, samples", f"{seed}, {result.samples:,}"),
+    ]
+    for name, value in rows:
+        table.add_row(name, value)
+    console = Console()
+    console.print(table)
+    if dump is not None:
+        console.print(f"samples: {dump}", markup=False, highlight=False, soft_wrap=True)
+
+
+@viz_app.command("entropies")
+def viz_entropies(
+    checkpoint: Annotated[
+        Path | None, typer.Argument(help="run.ckpt or run folder; default: the latest run.")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="PNG to write; default: entropies.png by the checkpoint.")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the sampled skills.")] = 0,
+) -> None:
+    """Draw H(S_n), H(S_n | Z) and H(Z) with H(Z | S_n), as the paper's figures 6 to 9."""
+    console = Console()
+    if checkpoint is None:
+        checkpoint = latest_checkpoint(runs_root())
+        console.print(f"using the latest run: {checkpoint}", markup=False, highlight=False)
+    _, skillset, path = _open_skillset(checkpoint)
+    from opeb_cli import plots
+
+    written = plots.draw_entropies(skillset, out or path.parent / "entropies.png", seed)
+    console.print(f"wrote {written}", markup=False, highlight=False, soft_wrap=True)
+
+
+@presets_app.command("list")
+def presets_list() -> None:
+    """Name, environment, estimator, policy size, budget and description of every preset."""
+    table = Table("name", "environment", "estimator", "|theta|", "budget", "description")
+    for name in presets.names():
+        config = resolve_config(None, name, None, [], None, None)
+        env = environments.get_environment(config.env)
+        n_theta = count_parameters(policy_sizes(config, env.obs_dim, env.skill_dim, env.action_dim))
+        budget = f"{config.budget.updates} updates"
+        if config.budget.seconds is not None:
+            budget += f" / {config.budget.seconds:g} s"
+        table.add_row(name, config.env, config.estimator, str(n_theta), budget, config.description)
+    Console().print(table)
+
+
+@presets_app.command("show")
+def presets_show(name: Annotated[str, typer.Argument(help="Preset name.")]) -> None:
+    """The full config a preset resolves to, over the defaults, as YAML."""
+    config = resolve_config(None, name, None, [], None, None)
+    typer.echo(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False), nl=False)
+
+
+@envs_app.command("list")
+def envs_list() -> None:
+    """Name, sizes and description of every environment."""
+    table = Table("name", "obs_dim", "action_dim", "skill_dim", "description")
+    for name in environments.names():
+        env = environments.get_environment(name)
+        sizes = (env.obs_dim, env.action_dim, env.skill_dim)
+        table.add_row(name, *(str(size) for size in sizes), env.description)
+    Console().print(table)
+
+
+def _open_skillset(path: Path) -> tuple[Checkpoint, Skillset, Path]:
+    """The checkpoint at ``path`` (a file or a run folder), its skillset and the file's path."""
+    checkpoint = load_checkpoint(path)
+    file = path / "run.ckpt" if path.is_dir() else path
+    try:
+        skillset = Skillset.from_checkpoint(checkpoint)
+    except KeyError:
+        raise CheckpointError(f"{str(file)!r} holds no config") from None
+    except ValidationError as error:
+        raise CheckpointError(f"{str(file)!r}: {describe_validation_error(error)}") from None
+    return checkpoint, skillset, file
+
+
+def _number(value: Any) -> str:
+    return f"{value:,}" if isinstance(value, int) else "unknown"
+
+
+def _seconds(value: Any) -> str:
+    return f"{value:.0f} s" if isinstance(value, int | float) else "unknown"
+
+
+def main() -> None:
+    """The console script ``opeb``."""
+    app()

@@ -1,0 +1,144 @@
+"""The training configuration: pydantic v2 models, unknown keys forbidden, every field documented.
+
+Resolution order (later wins): these defaults < a preset < a ``--config`` YAML file < ``--set``
+overrides. Names are plain words; the docstrings map them to the paper's symbols.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class BudgetConfig(_Section):
+    updates: int = Field(
+        300, ge=1, description="Phase-2 updates (each follows one interaction phase)."
+    )
+    seconds: float | None = Field(
+        None, gt=0, description="Wall-clock cap on training in seconds; null means none."
+    )
+
+
+class InteractionConfig(_Section):
+    skills_per_phase: int = Field(
+        256, ge=1, description="Skills executed greedily in each phase 1."
+    )
+    replay_capacity: int = Field(
+        4096, ge=1, description="Transitions (s0, a, s_n) kept in the replay buffer (FIFO)."
+    )
+    recent_fraction: float = Field(
+        0.0, ge=0, le=1, description="Share of each replay batch drawn from the newest phase."
+    )
+
+
+class PolicyConfig(_Section):
+    hidden: list[int] = Field([32], description="Hidden widths of the skill-conditioned policy pi.")
+    activation: Literal["tanh", "relu", "elu"] = "tanh"
+    init_scale: float = Field(
+        0.1,
+        gt=0,
+        description="Scale of the policy's initial output layer (small: skills start close).",
+    )
+    lr: float = Field(
+        3e-3, gt=0, description="Step size of the inner actor f_lambda, which outputs theta."
+    )
+    lr_final_fraction: float = Field(
+        1.0, gt=0, le=1, description="The step size decays linearly to lr x this by the last update."
+    )
+    optimizer: Literal["adam", "sgd"] = Field(
+        "adam", description="Update rule of the inner actor on theta."
+    )
+    steps_per_update: int = Field(
+        5, ge=1, description="Inner-actor steps per update, spread over the reward-function steps."
+    )
+
+
+class SkillSideConfig(_Section):
+    initial: float = Field(1.0, gt=0, description="Initial side l of the skill cube [-l/2, l/2]^d.")
+    minimum: float = Field(0.05, gt=0, description="Smallest side the outer actor may choose.")
+    maximum: float = Field(20.0, gt=0, description="Largest side the outer actor may choose.")
+    noise: float = Field(
+        0.1, ge=0, description="Std of log l~ around log l for outer-bandit candidates."
+    )
+    lr: float = Field(1e-2, gt=0, description="Step size of the outer actor f_psi (on log l).")
+    critic_lr: float = Field(1e-2, gt=0, description="Step size of the outer critic Q_nu.")
+    learn: bool = Field(True, description="Let the outer bandit move l; false keeps it fixed.")
+
+
+class RewardConfig(_Section):
+    latent_dim: int = Field(
+        2, ge=1, description="Dimension of z_n, the latent of p_eta and p_alpha."
+    )
+    hidden: list[int] = Field([64, 64], description="Hidden widths of p_eta, p_alpha, q_phi, Q_KL.")
+    activation: Literal["tanh", "relu", "elu"] = "elu"
+    batch: int = Field(
+        128, ge=1, description="Skills and replay transitions per reward-function step."
+    )
+    inner_steps: int = Field(40, ge=1, description="Reward-function steps per update (Eq. 7).")
+    lr: float = Field(
+        1e-3, gt=0, description="Adam step size of the latent model, abstraction, posterior."
+    )
+    kl_critic_lr: float = Field(1e-3, gt=0, description="Adam step size of the KL critic Q_KL.")
+    kl_critics: int = Field(
+        4, ge=1, description="KL critics in the ensemble (each fitted to its own replay batch)."
+    )
+    kl_pessimism: float = Field(
+        1.0, ge=0, description="The skillset sees mean + this x std of the KL critics' ensemble."
+    )
+    kl_estimator: Literal["closed-form", "one-sample"] = Field(
+        "closed-form", description="Eq. 7's KL on replay: exact expectation or the paper's sample."
+    )
+
+
+class PerParameterConfig(_Section):
+    noise: float = Field(0.05, gt=0, description="Std of the noisy value theta~_i of candidate i.")
+    candidates: int = Field(
+        4, ge=1, description="Antithetic candidate pairs per parameter copy per step."
+    )
+    inner_steps: int = Field(
+        10, ge=1, description="Fine-tuning steps of each copy's reward functions per update."
+    )
+    batch: int = Field(64, ge=1, description="Skills and replay transitions per copy per step.")
+    critic_lr: float = Field(0.05, gt=0, description="Step size of each inner critic Q_kappa_i.")
+    warm_start: bool = Field(
+        True, description="Start every copy from the shared reward functions at each update."
+    )
+
+
+class LoggingConfig(_Section):
+    log_every: int = Field(10, ge=1, description="Updates between log lines and metric records.")
+    quick_eval_every: int = Field(
+        50, ge=1, description="Updates between quick independent I^V checks."
+    )
+    quick_eval_samples: int = Field(4000, ge=100, description="Fresh skills in a quick I^V check.")
+    checkpoint_every: int = Field(50, ge=1, description="Updates between checkpoints.")
+
+
+class Config(_Section):
+    """Everything that defines a training run."""
+
+    description: str = Field("", description="One line shown by `opeb presets list`.")
+    env: str = Field("four-rooms", description="Environment name (`opeb envs list`).")
+    backend: Literal["jax", "torch"] = Field("jax", description="Array framework that trains.")
+    algo: Literal["opeb"] = Field("opeb", description="Learning algorithm.")
+    estimator: Literal["pathwise", "per-parameter"] = Field(
+        "pathwise", description="How the skillset's gradient is estimated (see algorithm.md)."
+    )
+    seed: int = Field(0, ge=0, description="Seed of every random draw in training.")
+    budget: BudgetConfig = BudgetConfig()
+    interaction: InteractionConfig = InteractionConfig()
+    policy: PolicyConfig = PolicyConfig()
+    skill_side: SkillSideConfig = SkillSideConfig()
+    reward: RewardConfig = RewardConfig()
+    per_parameter: PerParameterConfig = PerParameterConfig()
+    logging: LoggingConfig = LoggingConfig()
+
+
+def policy_sizes(config: Config, obs_dim: int, skill_dim: int, action_dim: int) -> list[int]:
+    """Layer widths of the policy network: ``[obs_dim + skill_dim, *hidden, action_dim]``."""
+    return [obs_dim + skill_dim, *config.policy.hidden, action_dim]

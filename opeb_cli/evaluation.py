@@ -1,0 +1,318 @@
+"""The independent evaluation protocol: the only source of the nats that opeb reports.
+
+It follows ``../shared/docs/evaluation.md``: draw fresh skills ``z ~ U([-l/2, l/2]^d)``, execute
+them greedily in the real environment, split the ``(z, s_n)`` pairs 70/10/20, fit a fresh
+diagonal-Gaussian posterior ``q(z | s_n)`` on the 70% (keeping the parameters that score best on
+the 10%), and report ``I^V = H(Z) + mean log q(z | s_n)`` on the held-out 20%. Nothing of the
+learner's own reward functions is used, so no method grades itself.
+
+JAX and optax are imported inside the functions that fit the posterior, so importing this module
+(and ``opeb --help``) needs neither.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from backends import core
+from environments import Environment
+
+HIDDEN = (256, 256, 256)
+LEARNING_RATE = 1e-3
+BATCH = 512
+EVAL_EVERY = 200
+FIT_STEPS = 4000
+QUICK_FIT_STEPS = 1000
+QUICK_BATCH = 256
+SPLIT = (0.7, 0.1, 0.2)
+MAX_LOW_DIM_OBS = 64
+STREAM_TAG = 0x0E7A1  # keeps the protocol's NumPy streams apart from any training generator
+
+
+class SkillsetLike(Protocol):
+    """What the protocol needs of a skillset: its environment, cube side, skills and actions."""
+
+    env: Environment
+    side: float
+
+    def sample_skills(self, rng: np.random.Generator, n: int) -> np.ndarray: ...
+
+    def actions(self, z: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass
+class Samples:
+    """Skills executed greedily once each: ``z``, their actions, terminal observations, truth."""
+
+    z: np.ndarray
+    a: np.ndarray
+    s_n: np.ndarray
+    truth: np.ndarray
+    l: float  # noqa: E741 (the skill side, named as in the samples file)
+    env: str
+
+
+@dataclass
+class EvalResult:
+    """``I^V(Z; S_n)`` in nats on the held-out split, with the entropies it is made of.
+
+    ``stderr`` is the standard error of ``nats`` over the held-out samples, ``exp_nats`` the
+    effective number of distinguishable skills, ``h_z = d log l`` and ``h_z_given_sn`` the
+    estimate ``-mean log q(z | s_n)``. ``samples`` counts all executed skills (all splits).
+    ``test_index`` and ``test_log_q`` (per held-out sample) are kept for dumping.
+    """
+
+    nats: float
+    stderr: float
+    exp_nats: float
+    h_z: float
+    h_z_given_sn: float
+    samples: int
+    seed: int
+    fit_steps: int
+    best_step: int
+    test_index: np.ndarray | None = field(default=None, repr=False)
+    test_log_q: np.ndarray | None = field(default=None, repr=False)
+
+    def summary(self) -> dict[str, float | int]:
+        """The scalar fields, ready for JSON."""
+        return {k: v for k, v in asdict(self).items() if not isinstance(v, np.ndarray | None)}
+
+
+def collect_samples(skillset: SkillsetLike, n: int, seed: int) -> Samples:
+    """Draw ``n`` fresh skills, execute each greedily once in the real environment."""
+    rng = np.random.default_rng([STREAM_TAG, seed, 0])
+    return execute_skills(skillset, skillset.sample_skills(rng, n), rng)
+
+
+def execute_skills(skillset: SkillsetLike, z: np.ndarray, rng: np.random.Generator) -> Samples:
+    """Execute skills ``z`` ``[n, d]`` greedily, with environment noise drawn from ``rng``."""
+    env = skillset.env
+    z = np.asarray(z, dtype=np.float32)
+    a = env.validate_actions(skillset.actions(z))
+    s_n, truth = env.execute(a, env.sample_noise(rng, len(z)))
+    return Samples(
+        z=z,
+        a=a,
+        s_n=np.asarray(s_n, dtype=np.float32),
+        truth=np.asarray(truth, dtype=np.float32),
+        l=float(skillset.side),
+        env=env.name,
+    )
+
+
+def write_samples(path: str | Path, samples: Samples) -> Path:
+    """Write ``samples`` as the ``.npz`` of ``evaluation.md`` (readable without unpickling)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("wb") as stream:
+        np.savez(
+            stream,
+            z=samples.z,
+            a=samples.a,
+            s_n=samples.s_n,
+            truth=samples.truth,
+            l=np.float64(samples.l),
+            env=np.array(samples.env),
+        )
+    return path
+
+
+def evaluate_skillset(skillset: SkillsetLike, samples: int = 50_000, seed: int = 0) -> EvalResult:
+    """The full protocol: ``samples`` fresh skills, scored with a freshly fitted posterior."""
+    data = collect_samples(skillset, samples, seed)
+    return score_samples(data.z, data.s_n, data.l, skillset.env.skill_dim, seed)
+
+
+def quick_evaluate(skillset: SkillsetLike, samples: int, seed: int) -> EvalResult:
+    """The same protocol with a short posterior fit: a cheap point of a training-time curve."""
+    data = collect_samples(skillset, samples, seed)
+    return score_samples(
+        data.z,
+        data.s_n,
+        data.l,
+        skillset.env.skill_dim,
+        seed,
+        steps=QUICK_FIT_STEPS,
+        batch=QUICK_BATCH,
+    )
+
+
+def score_samples(
+    z: np.ndarray,
+    s_n: np.ndarray,
+    side: float,
+    skill_dim: int,
+    seed: int,
+    *,
+    steps: int = FIT_STEPS,
+    batch: int = BATCH,
+    eval_every: int = EVAL_EVERY,
+    image: bool = False,
+) -> EvalResult:
+    """``I^V = H(Z) + mean log q(z | s_n)`` on the held-out 20% of ``(z, s_n)``.
+
+    ``side`` is the skill cube's ``l``; the posterior models ``u = z / l``, so
+    ``log q(z | s_n) = log q(u | s_n) - d log l``. The split, the initial weights and the
+    minibatches all follow from ``seed``, so a seed gives the same nats on the same backend.
+    ``image=True`` (or observations wider than 64 values) needs the convolutional posterior,
+    which is not implemented yet.
+    """
+    z, s_n = _check_inputs(z, s_n, side, skill_dim, image)
+    train, valid, test = split_indices(len(z), seed)
+    mean, std = standardisation(s_n[train])
+    x = (s_n - mean) / std
+    u = (z / side).astype(np.float32)
+    params, best_step = _fit_posterior(
+        (x[train], u[train]), (x[valid], u[valid]), seed, steps, batch, eval_every
+    )
+    h_z = skill_dim * math.log(side)
+    log_q = _log_prob(params, x[test], u[test]) - h_z
+    per_sample = h_z + log_q
+    nats = float(np.mean(per_sample))
+    return EvalResult(
+        nats=nats,
+        stderr=float(np.std(per_sample) / math.sqrt(len(test))),
+        exp_nats=float(math.exp(nats)),
+        h_z=h_z,
+        h_z_given_sn=float(-np.mean(log_q)),
+        samples=len(z),
+        seed=seed,
+        fit_steps=steps,
+        best_step=best_step,
+        test_index=test,
+        test_log_q=log_q,
+    )
+
+
+def _check_inputs(
+    z: np.ndarray, s_n: np.ndarray, side: float, skill_dim: int, image: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    z = np.asarray(z, dtype=np.float32)
+    s_n = np.asarray(s_n, dtype=np.float32)
+    if z.ndim != 2 or z.shape[1] != skill_dim or s_n.ndim != 2 or len(s_n) != len(z):
+        raise ValueError(
+            f"need z [N, {skill_dim}] and s_n [N, obs_dim]; got {z.shape} and {s_n.shape}"
+        )
+    if image or s_n.shape[1] > MAX_LOW_DIM_OBS:
+        raise NotImplementedError(
+            f"the image posterior (convolutional encoder with a spatial soft-argmax) is not "
+            f"implemented yet; observations of {s_n.shape[1]} values cannot be scored"
+        )
+    if not side > 0:
+        raise ValueError(f"the skill side must be positive, got {side}")
+    if len(z) < 20:
+        raise ValueError(f"need at least 20 samples to split 70/10/20, got {len(z)}")
+    return z, s_n
+
+
+def split_indices(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A seeded shuffle of ``range(n)`` cut into train (70%), validation (10%) and test (20%)."""
+    order = np.random.default_rng([STREAM_TAG, seed, 1]).permutation(n)
+    n_train = int(round(SPLIT[0] * n))
+    n_valid = int(round(SPLIT[1] * n))
+    return order[:n_train], order[n_train : n_train + n_valid], order[n_train + n_valid :]
+
+
+def standardisation(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-feature mean and std of ``x``; a constant feature gets std 1."""
+    mean = x.mean(axis=0)
+    std = x.std(axis=0)
+    return mean.astype(np.float32), np.where(std > 1e-8, std, 1.0).astype(np.float32)
+
+
+def _fit_posterior(
+    train: tuple[np.ndarray, np.ndarray],
+    valid: tuple[np.ndarray, np.ndarray],
+    seed: int,
+    steps: int,
+    batch: int,
+    eval_every: int,
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], int]:
+    """Adam on ``-log q(u | x)``; the parameters with the best validation score, and their step."""
+    import jax
+
+    sizes = (train[0].shape[1], *HIDDEN, 2 * train[1].shape[1])
+    init_key, data_key = jax.random.split(jax.random.PRNGKey(seed))
+    params = _init_mlp(init_key, sizes)
+    tools = _fit_tools(batch)
+    opt_state = tools.optimizer.init(params)
+    best, best_score, best_step, done = params, -math.inf, 0, 0
+    chunks = _chunks(steps, eval_every)
+    for chunk, chunk_key in zip(chunks, jax.random.split(data_key, len(chunks))):
+        params, opt_state = tools.run(params, opt_state, chunk_key, *train, chunk)
+        done += chunk
+        score = float(tools.mean_log_prob(params, *valid))
+        if score > best_score:
+            best, best_score, best_step = params, score, done
+    return jax.tree_util.tree_map(np.asarray, best), best_step
+
+
+def _chunks(steps: int, every: int) -> list[int]:
+    return [every] * (steps // every) + ([steps % every] if steps % every else [])
+
+
+def _init_mlp(key: Any, sizes: tuple[int, ...]) -> list[tuple[Any, Any]]:
+    """Weights and biases uniform in ``+-1/sqrt(fan_in)``.
+
+    Measured: with zero biases the ReLU kinks all start at the origin and the hand-made
+    four-rooms skillset needs two to three times as many steps to reach its score.
+    """
+    import jax
+
+    layers = []
+    keys = jax.random.split(key, 2 * (len(sizes) - 1))
+    for index, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        bound = 1.0 / math.sqrt(n_in)
+        weight = jax.random.uniform(keys[2 * index], (n_in, n_out), minval=-bound, maxval=bound)
+        bias = jax.random.uniform(keys[2 * index + 1], (n_out,), minval=-bound, maxval=bound)
+        layers.append((weight, bias))
+    return layers
+
+
+def _log_prob(params: Any, x: Any, u: Any) -> Any:
+    """Per-sample ``log q(u | x)`` of the posterior network."""
+    mean, log_std = core.gaussian_head(core.mlp_apply(params, x, "relu"))
+    return core.gaussian_log_prob(u, mean, log_std)
+
+
+@dataclass(frozen=True)
+class _FitTools:
+    optimizer: Any
+    run: Any
+    mean_log_prob: Any
+
+
+@functools.cache
+def _fit_tools(batch: int) -> _FitTools:
+    """The jitted training chunk and validation score, built once per batch size."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    optimizer = optax.adam(LEARNING_RATE)
+
+    def loss(params: Any, x: Any, u: Any) -> Any:
+        return -jnp.mean(_log_prob(params, x, u))
+
+    def step(carry: Any, key: Any, x: Any, u: Any) -> tuple[Any, None]:
+        params, opt_state = carry
+        index = jax.random.randint(key, (batch,), 0, x.shape[0])
+        grads = jax.grad(loss)(params, x[index], u[index])
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), None
+
+    @functools.partial(jax.jit, static_argnums=5)
+    def run(params: Any, opt_state: Any, key: Any, x: Any, u: Any, n_steps: int) -> Any:
+        body = functools.partial(step, x=x, u=u)
+        carry, _ = jax.lax.scan(body, (params, opt_state), jax.random.split(key, n_steps))
+        return carry
+
+    mean_log_prob = jax.jit(lambda params, x, u: jnp.mean(_log_prob(params, x, u)))
+    return _FitTools(optimizer=optimizer, run=run, mean_log_prob=mean_log_prob)

@@ -1,0 +1,144 @@
+"""Config resolution: defaults < preset < ``--config`` file < ``--set`` overrides < explicit flags.
+
+Every problem (unknown key, wrong type, out-of-range value, unknown preset or environment,
+unreadable file) becomes a :class:`ConfigError` whose message is one line naming the key path,
+the problem and, where there is a closed set, the valid choices.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ValidationError
+
+import environments
+import presets
+from opeb_cli.config import Config
+
+
+class ConfigError(ValueError):
+    """A training configuration that cannot be built from the user's input."""
+
+
+def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """``base`` updated by ``override``, recursing where both sides hold a mapping."""
+    merged = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def parse_sets(sets: list[str]) -> dict[str, Any]:
+    """Turn ``["a.b=1", ...]`` into a nested mapping; each value is read with ``yaml.safe_load``."""
+    layer: dict[str, Any] = {}
+    for item in sets:
+        key, equals, text = item.partition("=")
+        parts = key.strip().split(".")
+        if not equals or not all(parts):
+            raise ConfigError(f"--set {item!r}: expected key.path=value, e.g. reward.batch=64")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError:
+            raise ConfigError(f"--set {item!r}: the value is not valid YAML") from None
+        for part in reversed(parts):
+            value = {part: value}
+        layer = deep_merge(layer, value)
+    return layer
+
+
+def read_config_file(path: Path) -> dict[str, Any]:
+    """The mapping in a YAML config file (empty file: no settings)."""
+    try:
+        text = path.read_text("utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(path)!r} does not exist") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"config file {str(path)!r} cannot be read: {error}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(error, "problem", None) or "invalid syntax"
+        message = f"config file {str(path)!r} is not valid YAML{where}: {problem}"
+        raise ConfigError(message) from None
+    return _mapping(data, f"config file {str(path)!r}")
+
+
+def resolve_config(
+    env: str | None,
+    preset: str | None,
+    config_file: Path | None,
+    sets: list[str],
+    seed: int | None,
+    backend: str | None,
+) -> Config:
+    """Build and validate the training config from every layer of user input.
+
+    Without ``preset``, the preset named after the chosen environment is used if there is one.
+    """
+    file_layer = read_config_file(config_file) if config_file is not None else {}
+    set_layer = parse_sets(sets)
+    if preset is None:
+        chosen_env = env or set_layer.get("env") or file_layer.get("env") or Config().env
+        preset = chosen_env if chosen_env in presets.names() else None
+    try:
+        preset_layer = _mapping(presets.load(preset), f"preset {preset!r}") if preset else {}
+    except presets.UnknownPresetError as error:
+        raise ConfigError(str(error)) from None
+    flags = {key: value for key, value in (("env", env), ("seed", seed), ("backend", backend))
+             if value is not None}
+    merged: dict[str, Any] = {}
+    for layer in (preset_layer, file_layer, set_layer, flags):
+        merged = deep_merge(merged, layer)
+    try:
+        config = Config.model_validate(merged)
+    except ValidationError as error:
+        raise ConfigError(describe_validation_error(error)) from None
+    try:
+        environments.get_environment(config.env)
+    except environments.UnknownEnvironmentError as error:
+        raise ConfigError(str(error)) from None
+    return config
+
+
+def describe_validation_error(error: ValidationError) -> str:
+    """One line for the first problem of a validation error (and how many more there are)."""
+    problems = error.errors()
+    first = problems[0]
+    loc = [str(part) for part in first["loc"]]
+    path = ".".join(loc)
+    if first["type"] == "extra_forbidden":
+        parent = ".".join(loc[:-1])
+        where = f" of {parent!r}" if parent else ""
+        valid = ", ".join(_fields_at(Config, loc[:-1]))
+        message = f"unknown config key {path!r}; valid keys{where}: {valid}"
+    else:
+        got = repr(first["input"])
+        got = got if len(got) <= 60 else got[:57] + "..."
+        message = f"config key {path!r}: {first['msg']} (got {got})"
+    more = len(problems) - 1
+    return message + (f" (and {more} more problem{'s' if more > 1 else ''})" if more else "")
+
+
+def _fields_at(model: type[BaseModel], loc: list[str]) -> list[str]:
+    for part in loc:
+        annotation = model.model_fields[part].annotation
+        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
+            return []
+        model = annotation
+    return sorted(model.model_fields)
+
+
+def _mapping(data: Any, source: str) -> dict[str, Any]:
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        kind = type(data).__name__
+        raise ConfigError(f"{source} must hold a YAML mapping of config keys, not a {kind}")
+    return data

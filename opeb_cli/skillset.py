@@ -1,0 +1,119 @@
+"""A trained skillset read back from a checkpoint, run with NumPy: the policy and its decoders.
+
+Everything outside training (evaluation, figures) goes through this class, so it needs neither
+JAX nor torch. Array names follow the checkpoint layout written by the backends:
+
+- ``policy.theta`` (flat ``theta``) and ``skill_side.log_side`` (``log l``);
+- ``reward.obs_mean`` / ``reward.obs_std``: the standardisation of ``s_n`` for the abstraction;
+- ``reward.<net>.<i>.weight`` / ``.bias`` for ``latent_model`` (``p_eta``, input: action scaled to
+  [-1, 1]), ``abstraction`` (``p_alpha``, input: standardised ``s_n``) and ``posterior``
+  (``q_phi``, input: ``z_n``, output: the normalised skill ``u = z / l``); each ends in a
+  Gaussian head (mean, log std). A first layer with more input rows than the input takes the
+  shared networks' candidate features, which are zero outside the per-parameter copies.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from backends import core
+from environments import Environment, get_environment
+from opeb_cli.checkpoint import Checkpoint, CheckpointError
+from opeb_cli.config import Config, policy_sizes
+
+
+def mlp_from_arrays(
+    arrays: dict[str, np.ndarray], prefix: str
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The ``(W, b)`` layers stored under ``prefix.<i>.weight`` / ``prefix.<i>.bias``."""
+    layers = []
+    index = 0
+    while f"{prefix}.{index}.weight" in arrays:
+        layers.append((arrays[f"{prefix}.{index}.weight"], arrays[f"{prefix}.{index}.bias"]))
+        index += 1
+    if not layers:
+        raise CheckpointError(f"checkpoint has no network {prefix!r}")
+    return layers
+
+
+def mlp_to_arrays(layers: list[tuple[Any, Any]], prefix: str) -> dict[str, np.ndarray]:
+    """The inverse of :func:`mlp_from_arrays`."""
+    out = {}
+    for index, (weight, bias) in enumerate(layers):
+        out[f"{prefix}.{index}.weight"] = np.asarray(weight)
+        out[f"{prefix}.{index}.bias"] = np.asarray(bias)
+    return out
+
+
+@dataclass
+class Skillset:
+    """The frozen skillset ``(l, theta)`` of a checkpoint plus its training reward functions."""
+
+    env: Environment
+    config: Config
+    theta: np.ndarray
+    side: float
+    arrays: dict[str, np.ndarray]
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: Checkpoint) -> Skillset:
+        config = Config.model_validate(checkpoint.config)
+        env = get_environment(config.env)
+        try:
+            theta = checkpoint.arrays["policy.theta"].astype(np.float32)
+            side = float(np.exp(checkpoint.arrays["skill_side.log_side"]).item())
+        except KeyError as missing:
+            raise CheckpointError(f"checkpoint lacks the array {missing}") from None
+        return cls(env=env, config=config, theta=theta, side=side, arrays=checkpoint.arrays)
+
+    @property
+    def sizes(self) -> list[int]:
+        return policy_sizes(self.config, self.env.obs_dim, self.env.skill_dim, self.env.action_dim)
+
+    def sample_skills(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` skills uniform on the cube ``[-l/2, l/2]^d``."""
+        u = rng.random((n, self.env.skill_dim), dtype=np.float32) - 0.5
+        return (u * self.side).astype(np.float32)
+
+    def actions(self, z: np.ndarray) -> np.ndarray:
+        """The greedy open-loop actions of skills ``z`` ``[n, d]``."""
+        return np.asarray(
+            core.policy_actions(
+                self.theta,
+                self.sizes,
+                np.asarray(self.env.s0, dtype=np.float32),
+                np.asarray(z, dtype=np.float32),
+                self.env.action_low,
+                self.env.action_high,
+                self.config.policy.activation,
+            ),
+            dtype=np.float32,
+        )
+
+    def _sample_gaussian(self, prefix: str, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        layers = mlp_from_arrays(self.arrays, prefix)
+        extra = layers[0][0].shape[0] - x.shape[-1]
+        if extra > 0:
+            x = np.concatenate([x, np.zeros((*x.shape[:-1], extra), x.dtype)], axis=-1)
+        out = core.mlp_apply(layers, x, self.config.reward.activation)
+        mean, log_std = core.gaussian_head(out)
+        return mean + np.exp(log_std) * rng.standard_normal(mean.shape).astype(np.float32)
+
+    def _decode(self, z_n: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return self._sample_gaussian("reward.posterior", z_n, rng) * self.side
+
+    def decode_states(self, s_n: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Skills sampled from ``q_phi(z | z_n)``, ``z_n ~ p_alpha(z_n | s_n)``."""
+        mean, std = self.arrays["reward.obs_mean"], self.arrays["reward.obs_std"]
+        z_n = self._sample_gaussian("reward.abstraction", (s_n - mean) / std, rng)
+        return self._decode(z_n, rng)
+
+    def decode_actions(self, a: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Skills sampled from ``q_phi(z | z_n)``, ``z_n ~ p_eta(z_n | a)``."""
+        low, high = self.env.action_low, self.env.action_high
+        a_scaled = (a - 0.5 * (high + low)) / (0.5 * (high - low))
+        z_n = self._sample_gaussian("reward.latent_model", a_scaled, rng)
+        return self._decode(z_n, rng)

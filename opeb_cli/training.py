@@ -1,0 +1,222 @@
+"""The host side of a training run: its folder, the hooks a backend reports through, progress.
+
+A run folder holds ``config.yaml`` (the resolved config), ``metrics.jsonl`` (one JSON object per
+record, non-finite numbers as ``null``) and ``run.ckpt``. On a terminal a progress bar shows the
+updates done and a few key metrics; otherwise each record prints one plain line. The first Ctrl-C
+asks the backend to stop after the current update and write its checkpoint; a second one aborts.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import threading
+import time
+from contextlib import nullcontext
+from datetime import datetime
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import yaml
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from backends.protocol import Backend
+from opeb_cli.checkpoint import Checkpoint, save_checkpoint
+from opeb_cli.config import Config
+
+CHECKPOINT_NAME = "run.ckpt"
+KEY_METRICS = ("reward", "kl_replay", "quick_nats", "skill_side")
+
+
+class RunDirError(ValueError):
+    """A run folder that cannot be used (it already holds a run, or it is not a folder)."""
+
+
+def runs_root() -> Path:
+    """The folder that holds runs by default: ``$OPEB_RUNS_DIR``, else ``runs`` in the cwd."""
+    return Path(os.environ.get("OPEB_RUNS_DIR", "runs"))
+
+
+def default_run_dir(config: Config) -> Path:
+    """``<runs root>/<env>-<estimator>-<YYYYmmdd-HHMMSS>``, suffixed if that name is taken."""
+    stem = f"{config.env}-{config.estimator}-{datetime.now():%Y%m%d-%H%M%S}"
+    path, index = runs_root() / stem, 2
+    while path.exists():
+        path, index = runs_root() / f"{stem}-{index}", index + 1
+    return path
+
+
+def latest_checkpoint(root: Path) -> Path:
+    """The most recently written ``run.ckpt`` under ``root``."""
+    found = sorted(root.glob(f"**/{CHECKPOINT_NAME}"), key=lambda path: path.stat().st_mtime)
+    if not found:
+        raise RunDirError(f"no {CHECKPOINT_NAME} under {str(root)!r}; pass a checkpoint path")
+    return found[-1]
+
+
+def check_run_dir(path: Path) -> None:
+    """Refuse a path that is a file or a folder that already holds something."""
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise RunDirError(
+            f"run folder {str(path)!r} already exists and is not empty; choose another --out"
+        )
+
+
+def jsonable(value: Any) -> Any:
+    """``value`` as plain JSON types: arrays become lists, NaN and infinities become ``None``."""
+    if isinstance(value, dict):
+        return {str(key): jsonable(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(item) for item in value]
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if value is None or isinstance(value, bool | int | str):
+        return value
+    return jsonable(np.asarray(value).tolist())
+
+
+class RunHooks:
+    """The :class:`~backends.protocol.TrainingHooks` of one run folder."""
+
+    def __init__(
+        self,
+        config: Config,
+        out_dir: Path,
+        metrics: IO[str],
+        console: Console,
+        progress: Progress | None,
+    ) -> None:
+        self.config = config
+        self.checkpoint_path = out_dir / CHECKPOINT_NAME
+        self.console = console
+        self.stop_reason: str | None = None
+        self._metrics = metrics
+        self._progress = progress
+        self._task = (
+            progress.add_task("training", total=config.budget.updates, metrics="")
+            if progress is not None
+            else None
+        )
+        self._latest: dict[str, float] = {}
+        self._started = time.monotonic()
+
+    def record(self, metrics: dict[str, Any]) -> None:
+        row = jsonable(metrics)
+        self._metrics.write(json.dumps(row, allow_nan=False) + "\n")
+        self._metrics.flush()
+        self._latest.update(
+            {key: row[key] for key in KEY_METRICS if isinstance(row.get(key), int | float)}
+        )
+        shown = "  ".join(f"{key} {value:.4g}" for key, value in self._latest.items())
+        done = row.get("updates", 0)
+        if self._progress is not None and self._task is not None:
+            self._progress.update(self._task, completed=done, metrics=shown)
+        else:
+            elapsed = time.monotonic() - self._started
+            self.console.print(
+                f"update {done}/{self.config.budget.updates}  {shown}  {elapsed:.0f} s",
+                markup=False,
+                highlight=False,
+                soft_wrap=True,
+            )
+
+    def checkpoint(self, arrays: dict[str, np.ndarray], counters: dict[str, Any]) -> None:
+        save_checkpoint(self.checkpoint_path, Checkpoint(self._meta(counters), arrays))
+
+    def quick_eval(self, arrays: dict[str, np.ndarray]) -> dict[str, float]:
+        from opeb_cli import evaluation
+        from opeb_cli.skillset import Skillset
+
+        skillset = Skillset.from_checkpoint(Checkpoint(self._meta({}), arrays))
+        result = evaluation.quick_evaluate(
+            skillset, self.config.logging.quick_eval_samples, self.config.seed
+        )
+        return {"quick_nats": result.nats, "quick_stderr": result.stderr}
+
+    def should_stop(self) -> bool:
+        seconds = self.config.budget.seconds
+        if self.stop_reason is None and seconds is not None:
+            if time.monotonic() - self._started >= seconds:
+                self.stop_reason = f"the time budget of {seconds:g} s ran out"
+        return self.stop_reason is not None
+
+    def interrupt(self, signum: int, frame: Any) -> None:
+        """SIGINT handler: the first asks to stop and checkpoint, the second aborts."""
+        if self.stop_reason == "Ctrl-C":
+            raise KeyboardInterrupt
+        self.stop_reason = "Ctrl-C"
+        self.console.print(
+            "Ctrl-C: stopping after this update and writing the checkpoint "
+            "(press Ctrl-C again to abort without it)"
+        )
+
+    def _meta(self, counters: dict[str, Any]) -> dict[str, Any]:
+        config = self.config
+        return {
+            "config": config.model_dump(mode="json"),
+            "env": config.env,
+            "backend": config.backend,
+            "algo": config.algo,
+            "estimator": config.estimator,
+            "counters": jsonable(counters),
+        }
+
+
+def run_training(config: Config, backend: Backend, out_dir: Path, console: Console) -> Path:
+    """Train ``config`` with ``backend`` into ``out_dir``; return the checkpoint's path."""
+    check_run_dir(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "config.yaml").write_text(
+        yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False), "utf-8"
+    )
+    budget = f"{config.budget.updates} updates"
+    if config.budget.seconds is not None:
+        budget += f" or {config.budget.seconds:g} s"
+    console.print(
+        f"training {config.env} with {config.backend} ({config.estimator}, {budget})"
+        f" into {out_dir}",
+        markup=False,
+        highlight=False,
+    )
+    progress = (
+        Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("{task.fields[metrics]}"),
+            console=console,
+        )
+        if console.is_terminal
+        else None
+    )
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    with (out_dir / "metrics.jsonl").open("a", encoding="utf-8") as metrics:
+        hooks = RunHooks(config, out_dir, metrics, console, progress)
+        previous = signal.signal(signal.SIGINT, hooks.interrupt) if in_main_thread else None
+        try:
+            with progress if progress is not None else nullcontext():
+                counters = backend.train(config, hooks)
+        finally:
+            if in_main_thread:
+                signal.signal(signal.SIGINT, previous or signal.SIG_DFL)
+    if not hooks.checkpoint_path.exists():
+        raise RuntimeError(f"backend {backend.name!r} finished without writing a checkpoint")
+    if hooks.stop_reason is not None:
+        console.print(f"stopped early: {hooks.stop_reason}", markup=False, highlight=False)
+    console.print(
+        "updates {updates}, skills executed {skills}, primitive steps {steps}".format(
+            updates=counters.get("updates", "?"),
+            skills=counters.get("skills_executed", "?"),
+            steps=counters.get("primitive_steps", "?"),
+        ),
+        highlight=False,
+    )
+    console.print(
+        f"checkpoint: {hooks.checkpoint_path}", markup=False, highlight=False, soft_wrap=True
+    )
+    return hooks.checkpoint_path

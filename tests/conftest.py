@@ -1,0 +1,119 @@
+"""Shared fixtures: a CLI runner, an isolated working folder, synthetic checkpoints, a fake backend.
+
+The fake backend stands in for a real learner: it follows the hooks protocol (records metrics,
+writes checkpoints, honours ``should_stop``) with arrays in the checkpoint layout, in milliseconds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import backends
+from backends import core
+from environments import get_environment
+from opeb_cli.checkpoint import Checkpoint, save_checkpoint
+from opeb_cli.config import Config, policy_sizes
+from opeb_cli.skillset import mlp_to_arrays
+
+
+@pytest.fixture
+def runner() -> CliRunner:
+    return CliRunner()
+
+
+@pytest.fixture
+def workdir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """An empty current folder whose ``runs`` subfolder is the default runs folder."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("OPEB_RUNS_DIR", raising=False)
+    return tmp_path
+
+
+def skillset_arrays(config: Config, seed: int = 0) -> dict[str, np.ndarray]:
+    """Random arrays in the checkpoint layout of :mod:`opeb_cli.skillset` for ``config``."""
+    env = get_environment(config.env)
+    rng = np.random.default_rng(seed)
+    sizes = policy_sizes(config, env.obs_dim, env.skill_dim, env.action_dim)
+    arrays = {
+        "policy.theta": rng.normal(0, 0.5, core.count_parameters(sizes)).astype(np.float32),
+        "skill_side.log_side": np.asarray(np.log(config.skill_side.initial), dtype=np.float32),
+        "reward.obs_mean": np.zeros(env.obs_dim, np.float32),
+        "reward.obs_std": np.ones(env.obs_dim, np.float32),
+    }
+    latent = config.reward.latent_dim
+    inputs = {"latent_model": env.action_dim, "abstraction": env.obs_dim, "posterior": latent}
+    outputs = {"latent_model": latent, "abstraction": latent, "posterior": env.skill_dim}
+    for name, n_in in inputs.items():
+        widths = [n_in, *config.reward.hidden, 2 * outputs[name]]
+        layers = [
+            (rng.normal(0, 0.3, (a, b)).astype(np.float32), np.zeros(b, np.float32))
+            for a, b in zip(widths[:-1], widths[1:])
+        ]
+        arrays.update(mlp_to_arrays(layers, f"reward.{name}"))
+    return arrays
+
+
+@pytest.fixture
+def make_checkpoint(tmp_path: Path) -> Callable[..., Path]:
+    """Write a valid synthetic checkpoint (smoke-sized config) and return its path."""
+
+    def make(folder: str = "trained", **counters: Any) -> Path:
+        config = Config.model_validate({"policy": {"hidden": [16]}, "reward": {"hidden": [16]}})
+        meta = {
+            "config": config.model_dump(mode="json"),
+            "env": config.env,
+            "backend": "jax",
+            "algo": config.algo,
+            "estimator": config.estimator,
+            "counters": {"updates": 3, "skills_executed": 192, "primitive_steps": 960,
+                         "train_seconds": 1.5, **counters},
+        }
+        path = tmp_path / folder / "run.ckpt"
+        return save_checkpoint(path, Checkpoint(meta, skillset_arrays(config)))
+
+    return make
+
+
+class FakeBackend:
+    """A learner that trains nothing: it reports through the hooks as a real one does."""
+
+    name = "jax"
+
+    def __init__(self) -> None:
+        self.seen: list[Config] = []
+        self.arrays: dict[str, np.ndarray] = {}
+        self.step: Callable[[Any, int], None] = lambda hooks, update: None
+
+    def train(self, config: Config, hooks: Any) -> dict[str, Any]:
+        self.seen.append(config)
+        counters = {"updates": 0, "skills_executed": 0, "primitive_steps": 0, "train_seconds": 0.0}
+        self.arrays = arrays = skillset_arrays(config)
+        while counters["updates"] < config.budget.updates:
+            counters["updates"] += 1
+            counters["skills_executed"] += config.interaction.skills_per_phase
+            counters["primitive_steps"] += 5 * config.interaction.skills_per_phase
+            self.step(hooks, counters["updates"])
+            if counters["updates"] % config.logging.log_every == 0:
+                hooks.record({**counters, "reward": 1.0 / counters["updates"],
+                              "kl_replay": float("nan"), "skill_side": np.float32(1.0)})
+            if counters["updates"] % config.logging.checkpoint_every == 0:
+                hooks.checkpoint(arrays, dict(counters))
+            if hooks.should_stop():
+                break
+        hooks.checkpoint(arrays, dict(counters))
+        return counters
+
+
+@pytest.fixture
+def fake_backend(monkeypatch: pytest.MonkeyPatch) -> FakeBackend:
+    """``backends.get_backend('jax')`` returns a :class:`FakeBackend`; other names as before."""
+    fake = FakeBackend()
+    real = backends.get_backend
+    monkeypatch.setattr(backends, "get_backend", lambda name: fake if name == "jax" else real(name))
+    return fake

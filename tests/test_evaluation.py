@@ -1,0 +1,116 @@
+"""The evaluation protocol scores hand-made skillsets of known structure as it should."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from environments import NonFiniteActionError, get_environment
+from opeb_cli import evaluation
+
+FOUR_ROOMS = get_environment("four-rooms")
+
+
+class HandMadeSkillset:
+    """Skills mapped linearly onto ``spread`` x ``spread`` around the start, in five equal steps."""
+
+    def __init__(self, side: float, spread: float) -> None:
+        self.env = FOUR_ROOMS
+        self.side = side
+        self.spread = spread
+
+    def sample_skills(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        return ((rng.random((n, 2), dtype=np.float32) - 0.5) * self.side).astype(np.float32)
+
+    def actions(self, z: np.ndarray) -> np.ndarray:
+        step = self.spread * (z / self.side) / FOUR_ROOMS.n_steps
+        return np.tile(step, (1, FOUR_ROOMS.n_steps)).astype(np.float32)
+
+
+def test_ideal_skillset_scores_about_six_nats_on_four_rooms() -> None:
+    # 80% of the room's interior width 0.8: final offsets spread over [-0.32, 0.32]^2.
+    result = evaluation.evaluate_skillset(HandMadeSkillset(side=2.0, spread=0.64), 50_000, seed=0)
+    assert 5.9 < result.nats < 6.4
+    assert result.stderr < 0.05
+    assert result.h_z == pytest.approx(2 * math.log(2.0))
+    assert result.h_z_given_sn == pytest.approx(result.h_z - result.nats, abs=1e-4)
+    assert result.exp_nats == pytest.approx(math.exp(result.nats))
+    assert result.samples == 50_000
+
+
+def test_skills_that_all_do_the_same_thing_score_about_zero() -> None:
+    # The best Gaussian posterior of a uniform skill loses d/2 log(pi e / 6) = 0.35 nats.
+    samples = evaluation.collect_samples(HandMadeSkillset(side=3.0, spread=0.0), 5_000, seed=1)
+    result = evaluation.score_samples(samples.z, samples.s_n, samples.l, 2, seed=1, steps=600)
+    gaussian_gap = -math.log(math.pi * math.e / 6.0)
+    assert result.nats == pytest.approx(gaussian_gap, abs=0.12)
+
+
+def test_same_seed_gives_the_same_nats() -> None:
+    skillset = HandMadeSkillset(side=1.0, spread=0.64)
+    first = evaluation.quick_evaluate(skillset, 2_000, seed=3)
+    second = evaluation.quick_evaluate(skillset, 2_000, seed=3)
+    assert first.summary() == second.summary()
+
+
+def test_collect_samples_is_fresh_randomness_fixed_by_the_seed() -> None:
+    skillset = HandMadeSkillset(side=1.0, spread=0.64)
+    first = evaluation.collect_samples(skillset, 100, seed=5)
+    again = evaluation.collect_samples(skillset, 100, seed=5)
+    other = evaluation.collect_samples(skillset, 100, seed=6)
+    np.testing.assert_array_equal(first.s_n, again.s_n)
+    assert not np.allclose(first.z, other.z)
+    assert first.a.shape == (100, FOUR_ROOMS.action_dim)
+    assert first.truth.shape == (100, FOUR_ROOMS.truth_dim)
+    assert first.env == "four-rooms" and first.l == 1.0
+
+
+def test_non_finite_actions_are_refused_before_execution() -> None:
+    class Broken(HandMadeSkillset):
+        def actions(self, z: np.ndarray) -> np.ndarray:
+            return np.full((len(z), FOUR_ROOMS.action_dim), np.nan, dtype=np.float32)
+
+    with pytest.raises(NonFiniteActionError, match="four-rooms"):
+        evaluation.collect_samples(Broken(side=1.0, spread=0.64), 10, seed=0)
+
+
+def test_samples_file_reads_back_without_unpickling(tmp_path) -> None:
+    samples = evaluation.collect_samples(HandMadeSkillset(side=1.5, spread=0.64), 50, seed=0)
+    path = evaluation.write_samples(tmp_path / "samples.npz", samples)
+    with np.load(path, allow_pickle=False) as archive:
+        assert sorted(archive.files) == ["a", "env", "l", "s_n", "truth", "z"]
+        assert str(archive["env"]) == "four-rooms"
+        assert archive["l"].shape == () and float(archive["l"]) == 1.5
+        np.testing.assert_array_equal(archive["z"], samples.z)
+        np.testing.assert_array_equal(archive["a"], samples.a)
+        np.testing.assert_array_equal(archive["s_n"], samples.s_n)
+        np.testing.assert_array_equal(archive["truth"], samples.truth)
+
+
+def test_summary_is_plain_json() -> None:
+    samples = evaluation.collect_samples(HandMadeSkillset(side=1.0, spread=0.64), 200, seed=0)
+    result = evaluation.score_samples(samples.z, samples.s_n, 1.0, 2, seed=0, steps=10)
+    assert set(json.loads(json.dumps(result.summary()))) >= {"nats", "stderr", "seed", "samples"}
+    assert result.test_log_q.shape == result.test_index.shape == (40,)
+
+
+def test_image_observations_are_not_scored_yet() -> None:
+    z = np.zeros((100, 2), dtype=np.float32)
+    with pytest.raises(NotImplementedError, match="soft-argmax"):
+        evaluation.score_samples(z, np.zeros((100, 507), dtype=np.float32), 1.0, 2, seed=0)
+
+
+def test_split_is_seventy_ten_twenty_and_disjoint() -> None:
+    train, valid, test = evaluation.split_indices(1000, seed=0)
+    assert (len(train), len(valid), len(test)) == (700, 100, 200)
+    assert len(np.unique(np.concatenate([train, valid, test]))) == 1000
+
+
+def test_importing_the_module_does_not_import_jax() -> None:
+    code = "import sys, opeb_cli.evaluation; sys.exit('jax' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
