@@ -110,7 +110,8 @@ def evaluate(
     from opeb_cli import evaluation
 
     ckpt, skillset, path = _open_skillset(checkpoint)
-    result = evaluation.evaluate_skillset(skillset, samples, seed)
+    data = evaluation.collect_samples(skillset, samples, seed)
+    result = evaluation.score_samples(data.z, data.s_n, data.l, skillset.env.skill_dim, seed)
     counters = ckpt.counters
     report = jsonable({
         "nats": result.nats,
@@ -132,7 +133,7 @@ def evaluate(
     except OSError as error:
         typer.echo(f"note: eval.json not written ({error.strerror})", err=True)
     if dump is not None:
-        evaluation.write_samples(dump, evaluation.collect_samples(skillset, samples, seed))
+        evaluation.write_samples(dump, data)
     if as_json:
         typer.echo(json.dumps(report))
         return

@@ -48,7 +48,7 @@ class PolicyConfig(_Section):
         3e-3, gt=0, description="Step size of the inner actor f_lambda, which outputs theta."
     )
     lr_final_fraction: float = Field(
-        1.0, gt=0, le=1, description="The step size decays linearly to lr x this by the last update."
+        1.0, gt=0, le=1, description="Step size decays linearly to lr x this by the last update."
     )
     optimizer: Literal["adam", "sgd"] = Field(
         "adam", description="Update rule of the inner actor on theta."

@@ -239,10 +239,8 @@ def _fit_posterior(
     import jax
 
     sizes = (train[0].shape[1], *HIDDEN, 2 * train[1].shape[1])
-    init_key, data_key = jax.random.split(jax.random.PRNGKey(seed))
-    params = _init_mlp(init_key, sizes)
     tools = _fit_tools(batch)
-    opt_state = tools.optimizer.init(params)
+    params, opt_state, data_key = tools.init(jax.random.PRNGKey(seed), sizes)
     best, best_score, best_step, done = params, -math.inf, 0, 0
     chunks = _chunks(steps, eval_every)
     for chunk, chunk_key in zip(chunks, jax.random.split(data_key, len(chunks))):
@@ -284,19 +282,25 @@ def _log_prob(params: Any, x: Any, u: Any) -> Any:
 
 @dataclass(frozen=True)
 class _FitTools:
-    optimizer: Any
+    init: Any
     run: Any
     mean_log_prob: Any
 
 
 @functools.cache
 def _fit_tools(batch: int) -> _FitTools:
-    """The jitted training chunk and validation score, built once per batch size."""
+    """The jitted initialisation, training chunk and validation score, built once per batch."""
     import jax
     import jax.numpy as jnp
     import optax
 
     optimizer = optax.adam(LEARNING_RATE)
+
+    @functools.partial(jax.jit, static_argnums=1)
+    def init(key: Any, sizes: tuple[int, ...]) -> Any:
+        init_key, data_key = jax.random.split(key)
+        params = _init_mlp(init_key, sizes)
+        return params, optimizer.init(params), data_key
 
     def loss(params: Any, x: Any, u: Any) -> Any:
         return -jnp.mean(_log_prob(params, x, u))
@@ -315,4 +319,4 @@ def _fit_tools(batch: int) -> _FitTools:
         return carry
 
     mean_log_prob = jax.jit(lambda params, x, u: jnp.mean(_log_prob(params, x, u)))
-    return _FitTools(optimizer=optimizer, run=run, mean_log_prob=mean_log_prob)
+    return _FitTools(init=init, run=run, mean_log_prob=mean_log_prob)
