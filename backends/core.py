@@ -105,6 +105,18 @@ def gaussian_head(out: Array) -> tuple[Array, Array]:
     return out[..., :half], xp.clip(out[..., half:], LOG_STD_MIN, LOG_STD_MAX)
 
 
+def latent_head(out: Array, min_log_std: float = LOG_STD_MIN) -> tuple[Array, Array]:
+    """The Gaussian over ``z_n`` of the latent model and the abstraction.
+
+    Its mean is squashed into ``[-1, 1]`` and its log std clipped below at ``min_log_std``, so the
+    latent channel has a finite resolution: an over-sharp latent model can no longer buy
+    posterior log-likelihood with KL one for one (see ``reward.latent_min_log_std``).
+    """
+    xp = array_namespace(out)
+    mean, log_std = gaussian_head(out)
+    return xp.tanh(mean), xp.clip(log_std, min_log_std, LOG_STD_MAX)
+
+
 def layer_shapes(sizes: Sequence[int]) -> list[tuple[tuple[int, int], tuple[int]]]:
     """Shapes of ``(W, b)`` for a dense network with layer widths ``sizes``."""
     return [((n_in, n_out), (n_out,)) for n_in, n_out in zip(sizes[:-1], sizes[1:])]

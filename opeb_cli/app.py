@@ -56,6 +56,9 @@ class _Group(TyperGroup):
         except USER_ERRORS as error:
             typer.echo(f"error: {error}", err=True)
             raise typer.Exit(2) from None
+        except FloatingPointError as error:
+            typer.echo(f"error: training stopped: {error}", err=True)
+            raise typer.Exit(1) from None
 
 
 app = typer.Typer(
@@ -110,8 +113,7 @@ def evaluate(
     from opeb_cli import evaluation
 
     ckpt, skillset, path = _open_skillset(checkpoint)
-    data = evaluation.collect_samples(skillset, samples, seed)
-    result = evaluation.score_samples(data.z, data.s_n, data.l, skillset.env.skill_dim, seed)
+    result = evaluation.evaluate_skillset(skillset, samples, seed)
     counters = ckpt.counters
     report = jsonable({
         "nats": result.nats,
@@ -133,7 +135,8 @@ def evaluate(
     except OSError as error:
         typer.echo(f"note: eval.json not written ({error.strerror})", err=True)
     if dump is not None:
-        evaluation.write_samples(dump, data)
+        # The same seed draws the same skills and noise: these are the samples just scored.
+        evaluation.write_samples(dump, evaluation.collect_samples(skillset, samples, seed))
     if as_json:
         typer.echo(json.dumps(report))
         return

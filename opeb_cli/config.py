@@ -50,6 +50,7 @@ class PolicyConfig(_Section):
     lr_final_fraction: float = Field(
         1.0, gt=0, le=1, description="Step size decays linearly to lr x this by the last update."
     )
+    batch: int = Field(256, ge=1, description="Skills per skillset (inner-actor) step.")
     optimizer: Literal["adam", "sgd"] = Field(
         "adam", description="Update rule of the inner actor on theta."
     )
@@ -84,6 +85,12 @@ class RewardConfig(_Section):
         1e-3, gt=0, description="Adam step size of the latent model, abstraction, posterior."
     )
     kl_critic_lr: float = Field(1e-3, gt=0, description="Adam step size of the KL critic Q_KL.")
+    latent_min_log_std: float = Field(
+        -4.0,
+        ge=-9.0,
+        le=2.0,
+        description="Floor of log std of p_eta and p_alpha, whose means lie in [-1, 1].",
+    )
     kl_critics: int = Field(
         4, ge=1, description="KL critics in the ensemble (each fitted to its own replay batch)."
     )
@@ -104,6 +111,12 @@ class PerParameterConfig(_Section):
         10, ge=1, description="Fine-tuning steps of each copy's reward functions per update."
     )
     batch: int = Field(64, ge=1, description="Skills and replay transitions per copy per step.")
+    copy_lr: float = Field(
+        1e-5, ge=0, description="Step size of the copies' fine-tuning; 0 keeps them warm-started."
+    )
+    copy_optimizer: Literal["adam", "sgd"] = Field(
+        "adam", description="Update rule of the copies' fine-tuning."
+    )
     critic_lr: float = Field(0.05, gt=0, description="Step size of each inner critic Q_kappa_i.")
     warm_start: bool = Field(
         True, description="Start every copy from the shared reward functions at each update."
@@ -115,7 +128,7 @@ class LoggingConfig(_Section):
     quick_eval_every: int = Field(
         50, ge=1, description="Updates between quick independent I^V checks."
     )
-    quick_eval_samples: int = Field(4000, ge=100, description="Fresh skills in a quick I^V check.")
+    quick_eval_samples: int = Field(10000, ge=100, description="Fresh skills in a quick I^V check.")
     checkpoint_every: int = Field(50, ge=1, description="Updates between checkpoints.")
 
 

@@ -93,13 +93,18 @@ class Skillset:
             dtype=np.float32,
         )
 
-    def _sample_gaussian(self, prefix: str, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def _sample_gaussian(
+        self, prefix: str, x: np.ndarray, rng: np.random.Generator, latent: bool = False
+    ) -> np.ndarray:
         layers = mlp_from_arrays(self.arrays, prefix)
         extra = layers[0][0].shape[0] - x.shape[-1]
         if extra > 0:
             x = np.concatenate([x, np.zeros((*x.shape[:-1], extra), x.dtype)], axis=-1)
         out = core.mlp_apply(layers, x, self.config.reward.activation)
-        mean, log_std = core.gaussian_head(out)
+        if latent:
+            mean, log_std = core.latent_head(out, self.config.reward.latent_min_log_std)
+        else:
+            mean, log_std = core.gaussian_head(out)
         return mean + np.exp(log_std) * rng.standard_normal(mean.shape).astype(np.float32)
 
     def _decode(self, z_n: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -108,12 +113,12 @@ class Skillset:
     def decode_states(self, s_n: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Skills sampled from ``q_phi(z | z_n)``, ``z_n ~ p_alpha(z_n | s_n)``."""
         mean, std = self.arrays["reward.obs_mean"], self.arrays["reward.obs_std"]
-        z_n = self._sample_gaussian("reward.abstraction", (s_n - mean) / std, rng)
+        z_n = self._sample_gaussian("reward.abstraction", (s_n - mean) / std, rng, latent=True)
         return self._decode(z_n, rng)
 
     def decode_actions(self, a: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Skills sampled from ``q_phi(z | z_n)``, ``z_n ~ p_eta(z_n | a)``."""
         low, high = self.env.action_low, self.env.action_high
         a_scaled = (a - 0.5 * (high + low)) / (0.5 * (high - low))
-        z_n = self._sample_gaussian("reward.latent_model", a_scaled, rng)
+        z_n = self._sample_gaussian("reward.latent_model", a_scaled, rng, latent=True)
         return self._decode(z_n, rng)

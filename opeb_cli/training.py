@@ -29,7 +29,16 @@ from opeb_cli.checkpoint import Checkpoint, save_checkpoint
 from opeb_cli.config import Config
 
 CHECKPOINT_NAME = "run.ckpt"
-KEY_METRICS = ("reward", "kl_replay", "quick_nats", "skill_side")
+KEY_METRICS = (
+    "reward",
+    "log_q",
+    "kl_replay",
+    "kl_onpolicy_measured",
+    "kl_onpolicy_predicted",
+    "skill_side",
+    "quick_nats",
+    "updates_per_second",
+)
 
 
 class RunDirError(ValueError):

@@ -17,6 +17,7 @@ import pytest
 import yaml
 
 import opeb_cli
+import presets
 from opeb_cli import evaluation
 from opeb_cli.app import app
 from opeb_cli.checkpoint import load_checkpoint
@@ -24,6 +25,9 @@ from opeb_cli.config import Config
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = ["train", "--preset", "smoke", "--backend", "jax"]
+SMOKE_CONFIG = Config.model_validate(presets.load("smoke"))
+SMOKE_UPDATES = SMOKE_CONFIG.budget.updates
+SMOKE_LOG_EVERY = SMOKE_CONFIG.logging.log_every
 
 
 def assert_one_line_error(result, *expected: str) -> None:
@@ -87,17 +91,18 @@ def test_train_writes_config_metrics_and_checkpoint(runner, workdir, fake_backen
     run = workdir / "run"
     config = Config.model_validate(yaml.safe_load((run / "config.yaml").read_text()))
     assert config == fake_backend.seen[0]
-    assert (config.seed, config.budget.updates) == (4, 30)
+    assert (config.seed, config.budget.updates) == (4, SMOKE_UPDATES)
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    assert [row["updates"] for row in rows] == [5, 10, 15, 20, 25, 30]
+    expected = list(range(SMOKE_LOG_EVERY, SMOKE_UPDATES + 1, SMOKE_LOG_EVERY))
+    assert [row["updates"] for row in rows] == expected
     assert rows[0]["kl_replay"] is None and rows[0]["skill_side"] == 1.0
     checkpoint = load_checkpoint(run / "run.ckpt")
     assert checkpoint.meta["env"] == "four-rooms" and checkpoint.meta["backend"] == "jax"
     assert checkpoint.meta["estimator"] == "pathwise"
-    assert checkpoint.counters["updates"] == 30
+    assert checkpoint.counters["updates"] == SMOKE_UPDATES
     assert Config.model_validate(checkpoint.config) == config
     assert f"checkpoint: {Path('run') / 'run.ckpt'}" in result.stdout
-    assert "update 5/30" in result.stdout
+    assert f"update {SMOKE_LOG_EVERY}/{SMOKE_UPDATES}" in result.stdout
     again = runner.invoke(app, ["train", "--config", "run/config.yaml", "--out", "again"])
     assert again.exit_code == 0, again.output
     assert fake_backend.seen[1] == config
@@ -119,7 +124,7 @@ def test_train_stops_when_the_time_budget_runs_out(runner, workdir, fake_backend
     result = runner.invoke(app, [*SMOKE, "--set", "budget.seconds=0.05", "--out", "run"])
     assert result.exit_code == 0, result.output
     assert "stopped early: the time budget of 0.05 s ran out" in result.stdout
-    assert load_checkpoint(workdir / "run" / "run.ckpt").counters["updates"] < 30
+    assert load_checkpoint(workdir / "run" / "run.ckpt").counters["updates"] < SMOKE_UPDATES
 
 
 def test_first_ctrl_c_stops_training_and_still_checkpoints(runner, workdir, fake_backend) -> None:
@@ -149,7 +154,7 @@ def test_quick_eval_hook_scores_the_skillset_in_the_arrays(
     fake_backend.step = lambda hooks, update: answers.append(hooks.quick_eval(fake_backend.arrays))
     result = runner.invoke(app, [*SMOKE, "--set", "budget.updates=1", "--out", "run"])
     assert result.exit_code == 0, result.output
-    assert calls == [("four-rooms", (250,), 4000, 0)]
+    assert calls == [("four-rooms", (250,), Config().logging.quick_eval_samples, 0)]
     assert answers == [{"quick_nats": 2.5, "quick_stderr": 0.1}]
 
 
@@ -287,7 +292,7 @@ def test_viz_entropies_without_runs_is_one_line(runner, workdir) -> None:
 def test_presets_list_shows_every_preset(runner) -> None:
     result = runner.invoke(app, ["presets", "list"], env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
-    for text in ("smoke", "four-rooms-per-parameter", "per-parameter", "250", "30 updates"):
+    for text in ("smoke", "four-rooms-per-parameter", "per-parameter", "490", "2000 updates"):
         assert text in result.stdout
 
 
@@ -295,7 +300,7 @@ def test_presets_show_prints_the_resolved_config(runner) -> None:
     result = runner.invoke(app, ["presets", "show", "smoke"])
     assert result.exit_code == 0, result.output
     config = Config.model_validate(yaml.safe_load(result.stdout))
-    assert config.budget.updates == 30 and config.reward.lr == Config().reward.lr
+    assert config.budget.updates == SMOKE_UPDATES and config.reward.lr == Config().reward.lr
 
 
 def test_presets_show_unknown_is_one_line(runner) -> None:
@@ -316,4 +321,6 @@ def test_smoke_preset_trains_and_evaluates_with_the_real_jax_backend(runner, wor
     result = runner.invoke(app, ["eval", "run", "--samples", "500", "--json"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
-    assert np.isfinite(report["nats"]) and report["skills_executed"] == 30 * 64
+    assert np.isfinite(report["nats"]) and report["skills_executed"] == (
+        SMOKE_UPDATES * SMOKE_CONFIG.interaction.skills_per_phase
+    )

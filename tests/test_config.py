@@ -30,7 +30,9 @@ def test_unknown_preset_names_the_valid_ones() -> None:
 
 def test_smoke_preset_sets_its_numbers_over_the_defaults() -> None:
     config = resolve(preset="smoke")
-    assert (config.budget.updates, config.interaction.skills_per_phase) == (30, 64)
+    raw = presets.load("smoke")
+    expected = (raw["budget"]["updates"], raw["interaction"]["skills_per_phase"])
+    assert (config.budget.updates, config.interaction.skills_per_phase) == expected
     assert config.policy.hidden == [16]
     assert config.reward.lr == Config().reward.lr
 
@@ -48,7 +50,8 @@ def test_layers_apply_in_order_preset_file_set_flags(tmp_path: Path) -> None:
     assert config.budget.updates == 7  # file over preset
     assert config.reward.batch == 16  # --set over file
     assert config.seed == 3  # flag over --set
-    assert config.reward.inner_steps == 10  # preset value kept where nothing overrides it
+    # the preset's value is kept where nothing overrides it
+    assert config.reward.inner_steps == presets.load("smoke")["reward"]["inner_steps"]
 
 
 def test_scientific_notation_becomes_a_float_via_set_and_file(tmp_path: Path) -> None:

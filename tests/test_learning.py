@@ -76,11 +76,18 @@ def test_update_reports_the_reward_terms_and_the_honesty_checks(estimator):
         assert -1.0 <= metrics["gradient_cosine_vs_pathwise"] <= 1.0
 
 
+def quick_nats(learner: Learner) -> float:
+    """The evaluation protocol on 6,000 fresh skills with a shorter posterior fit."""
+    skillset = skillset_of(learner)
+    data = evaluation.collect_samples(skillset, 6000, seed=3)
+    return evaluation.score_samples(data.z, data.s_n, data.l, 2, seed=3, steps=1500).nats
+
+
 def test_smoke_preset_learns_well_above_an_untrained_policy():
     learner = Learner(smoke_config())
-    untrained = evaluation.evaluate_skillset(skillset_of(learner), samples=6000, seed=3).nats
+    untrained = quick_nats(learner)
     while learner.counters["updates"] < learner.config.budget.updates:
         learner.step()
-    trained = evaluation.evaluate_skillset(skillset_of(learner), samples=6000, seed=3).nats
-    assert trained > untrained + 1.5, (untrained, trained)
-    assert trained > 3.0, (untrained, trained)
+    trained = quick_nats(learner)
+    assert untrained < 0.5, untrained
+    assert trained > untrained + 2.0, (untrained, trained)

@@ -41,6 +41,7 @@ def make_problem(config: Config, env: Environment) -> objective.Problem:
         action_high=tuple(float(x) for x in env.action_high),
         kl_pessimism=config.reward.kl_pessimism,
         kl_estimator=config.reward.kl_estimator,
+        latent_min_log_std=config.reward.latent_min_log_std,
         replay_recent=config.interaction.skills_per_phase,
         replay_recent_fraction=config.interaction.recent_fraction,
     )
@@ -194,7 +195,6 @@ class Learner:
                 )
         self.counters["updates"] += 1
         elapsed = time.perf_counter() - started
-        self.counters["train_seconds"] += elapsed
         return {
             **measured,
             **metrics,
@@ -213,6 +213,7 @@ def train(config: Config, hooks: TrainingHooks) -> dict[str, Any]:
     started = time.perf_counter()
     while learner.counters["updates"] < config.budget.updates:
         metrics = learner.step()
+        learner.counters["train_seconds"] = time.perf_counter() - started
         done = learner.counters["updates"]
         record: dict[str, Any] = {}
         if done % log.quick_eval_every == 0:
@@ -222,7 +223,6 @@ def train(config: Config, hooks: TrainingHooks) -> dict[str, Any]:
             hooks.record(
                 {
                     **learner.counters,
-                    "wall_seconds": time.perf_counter() - started,
                     "n_theta": learner.n_theta,
                     **metrics,
                     **record,

@@ -31,6 +31,7 @@ class Problem:
     action_high: tuple[float, ...]
     kl_pessimism: float
     kl_estimator: str
+    latent_min_log_std: float = core.LOG_STD_MIN
     replay_recent: int = 0
     replay_recent_fraction: float = 0.0
 
@@ -66,13 +67,20 @@ def gaussian(problem: Problem, layers, x: jax.Array, cand: jax.Array):
     )
 
 
+def _latent(problem: Problem, layers, x: jax.Array, cand: jax.Array):
+    out = core.mlp_apply(layers, _with_candidate(x, cand), problem.reward_activation)
+    return core.latent_head(out, problem.latent_min_log_std)
+
+
 def latent_of_actions(problem: Problem, nets, a, cand):
-    return gaussian(problem, nets["latent_model"], problem.scale_actions(a), cand)
+    """``p_eta(z_n | a)``: mean and log std of the latent of actions ``a``."""
+    return _latent(problem, nets["latent_model"], problem.scale_actions(a), cand)
 
 
 def latent_of_states(problem: Problem, nets, s_n, obs_stats, cand):
+    """``p_alpha(z_n | s_n)``: mean and log std of the latent of observations ``s_n``."""
     mean, std = obs_stats
-    return gaussian(problem, nets["abstraction"], (s_n - mean) / std, cand)
+    return _latent(problem, nets["abstraction"], (s_n - mean) / std, cand)
 
 
 def kl_critic_values(problem: Problem, kl_layers, a, cand) -> jax.Array:

@@ -28,7 +28,7 @@ def decaying(config: Config, lr: float, steps_per_update: int) -> optax.Schedule
 def skillset_step(problem, config: Config, policy_opt, side_opt, state: dict, key: jax.Array):
     """One ascent step of ``R`` in ``theta`` (and ``log l`` when it is learned)."""
     k_u, k_e = jax.random.split(key)
-    batch, latent_dim = config.reward.batch, config.reward.latent_dim
+    batch, latent_dim = config.policy.batch, config.reward.latent_dim
     u = jax.random.uniform(k_u, (batch, problem.skill_dim)) - 0.5
     latent_noise = jax.random.normal(k_e, (batch, latent_dim))
     cand = jnp.zeros((CANDIDATE_FEATURES,))

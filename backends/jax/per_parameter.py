@@ -51,6 +51,9 @@ def make_update(problem, config: Config):
     batch, latent_dim, skill_dim = pp.batch, config.reward.latent_dim, problem.skill_dim
     optimiser = optax.adam(config.reward.lr)
     kl_optimiser = optax.adam(config.reward.kl_critic_lr)
+    copy_rule = optax.sgd if pp.copy_optimizer == "sgd" else optax.adam
+    copy_optimiser = copy_rule(pp.copy_lr)
+    copy_kl_optimiser = copy_rule(pp.copy_lr)
     policy_opt = _policy_optimiser(config)
     side_opt = optax.adam(decaying(config, config.skill_side.lr, 1))
     shared_round = steps.make_reward_round(
@@ -100,7 +103,7 @@ def make_update(problem, config: Config):
 
         (_, rewards), grads = jax.value_and_grad(loss, has_aux=True)(trainable)
         reward_opt, kl_opt = opt_state
-        updates, reward_opt = optimiser.update(grads, reward_opt, trainable)
+        updates, reward_opt = copy_optimiser.update(grads, reward_opt, trainable)
         trainable = optax.apply_updates(trainable, updates)
 
         members = jax.tree_util.tree_leaves(kl_layers)[0].shape[0]
@@ -113,7 +116,7 @@ def make_update(problem, config: Config):
                 problem, layers, frozen, a_rk, s_rk, obs_stats, kl_noise_k, cand
             )[0]
         )(kl_layers)
-        kl_updates, kl_opt = kl_optimiser.update(kl_grads, kl_opt, kl_layers)
+        kl_updates, kl_opt = copy_kl_optimiser.update(kl_grads, kl_opt, kl_layers)
         kl_layers = optax.apply_updates(kl_layers, kl_updates)
 
         rewards = jax.lax.stop_gradient(rewards)
@@ -127,9 +130,9 @@ def make_update(problem, config: Config):
     def copies_round(state, key):
         shared = state["nets"]
         nets = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_copies, *x.shape)), shared)
-        opt_state = jax.vmap(lambda n: steps.init_reward_opt_state(optimiser, kl_optimiser, n))(
-            nets
-        )
+        opt_state = jax.vmap(
+            lambda n: steps.init_reward_opt_state(copy_optimiser, copy_kl_optimiser, n)
+        )(nets)
         indices = jnp.arange(n_copies)
 
         def inner(carry, step_key):
