@@ -106,18 +106,10 @@ def make_update(problem, config: Config):
         updates, reward_opt = copy_optimiser.update(grads, reward_opt, trainable)
         trainable = optax.apply_updates(trainable, updates)
 
-        members = jax.tree_util.tree_leaves(kl_layers)[0].shape[0]
-        a_rk, s_rk = problem.draw_replay(buffer, k_kr, (members, batch))
-        kl_noise_k = jax.random.normal(k_kn, (members, batch, latent_dim))
-        frozen = jax.lax.stop_gradient({**trainable, "kl_critic": kl_layers})
-        cand = jnp.reshape(eps[0], (CANDIDATE_FEATURES,))
-        kl_grads = jax.grad(
-            lambda layers: objective.kl_critic_loss(
-                problem, layers, frozen, a_rk, s_rk, obs_stats, kl_noise_k, cand
-            )[0]
-        )(kl_layers)
-        kl_updates, kl_opt = copy_kl_optimiser.update(kl_grads, kl_opt, kl_layers)
-        kl_layers = optax.apply_updates(kl_layers, kl_updates)
+        kl_layers, kl_opt, _ = steps.kl_critic_step(
+            problem, copy_kl_optimiser, trainable, kl_layers, kl_opt, (k_kr, k_kn), buffer,
+            obs_stats, jnp.reshape(eps[0], (CANDIDATE_FEATURES,)), batch, latent_dim,
+        )
 
         rewards = jax.lax.stop_gradient(rewards)
         features = jnp.stack([jnp.ones_like(eps_all), eps_all, eps_all**2], axis=-1)

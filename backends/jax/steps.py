@@ -57,18 +57,10 @@ def reward_function_step(
     updates, reward_opt = optimiser.update(grads, reward_opt, trainable)
     trainable = optax.apply_updates(trainable, updates)
 
-    members = jax.tree_util.tree_leaves(kl_layers)[0].shape[0]
-    a_rk, s_rk = problem.draw_replay(buffer, k_kr, (members, batch))
-    kl_noise_k = jax.random.normal(k_kn, (members, batch, latent_dim))
-    frozen = jax.lax.stop_gradient({**trainable, "kl_critic": kl_layers})
-    (kl_loss, kl_target), kl_grads = jax.value_and_grad(
-        lambda layers: objective.kl_critic_loss(
-            problem, layers, frozen, a_rk, s_rk, obs_stats, kl_noise_k, cand
-        ),
-        has_aux=True,
-    )(kl_layers)
-    kl_updates, kl_opt = kl_optimiser.update(kl_grads, kl_opt, kl_layers)
-    kl_layers = optax.apply_updates(kl_layers, kl_updates)
+    kl_layers, kl_opt, (kl_loss, kl_target) = kl_critic_step(
+        problem, kl_optimiser, trainable, kl_layers, kl_opt, (k_kr, k_kn), buffer, obs_stats,
+        cand, batch, latent_dim,
+    )
     metrics = {
         "objective": -neg_j,
         "log_q_train": terms["log_q"],
@@ -77,6 +69,34 @@ def reward_function_step(
         "kl_critic_target": kl_target,
     }
     return {**trainable, "kl_critic": kl_layers}, (reward_opt, kl_opt), metrics
+
+
+def kl_critic_step(
+    problem: Problem,
+    kl_optimiser: optax.GradientTransformation,
+    reward_nets: dict,
+    kl_layers,
+    kl_opt,
+    keys: tuple[jax.Array, jax.Array],
+    buffer: dict,
+    obs_stats: tuple,
+    cand: jax.Array,
+    batch: int,
+    latent_dim: int,
+):
+    """One Adam step of every KL-critic member on the replay KL of its own batch."""
+    members = jax.tree_util.tree_leaves(kl_layers)[0].shape[0]
+    a_rk, s_rk = problem.draw_replay(buffer, keys[0], (members, batch))
+    kl_noise_k = jax.random.normal(keys[1], (members, batch, latent_dim))
+    frozen = jax.lax.stop_gradient({**reward_nets, "kl_critic": kl_layers})
+    (kl_loss, kl_target), kl_grads = jax.value_and_grad(
+        lambda layers: objective.kl_critic_loss(
+            problem, layers, frozen, a_rk, s_rk, obs_stats, kl_noise_k, cand
+        ),
+        has_aux=True,
+    )(kl_layers)
+    kl_updates, kl_opt = kl_optimiser.update(kl_grads, kl_opt, kl_layers)
+    return optax.apply_updates(kl_layers, kl_updates), kl_opt, (kl_loss, kl_target)
 
 
 def make_reward_round(problem: Problem, config, optimiser, kl_optimiser, n_steps: int):
