@@ -32,7 +32,7 @@ class InteractionConfig(_Section):
         4096, ge=1, description="Transitions (s0, a, s_n) kept in the replay buffer (FIFO)."
     )
     recent_fraction: float = Field(
-        0.0, ge=0, le=1, description="Share of each replay batch drawn from the newest phase."
+        0.5, ge=0, le=1, description="Share of each replay batch drawn from the newest phase."
     )
 
 
@@ -45,7 +45,7 @@ class PolicyConfig(_Section):
         description="Scale of the policy's initial output layer (small: skills start close).",
     )
     lr: float = Field(
-        3e-3, gt=0, description="Step size of the inner actor f_lambda, which outputs theta."
+        1e-3, gt=0, description="Step size of the inner actor f_lambda, which outputs theta."
     )
     lr_final_fraction: float = Field(
         1.0, gt=0, le=1, description="Step size decays linearly to lr x this by the last update."
@@ -67,7 +67,6 @@ class SkillSideConfig(_Section):
         0.1, ge=0, description="Std of log l~ around log l for outer-bandit candidates."
     )
     lr: float = Field(1e-2, gt=0, description="Step size of the outer actor f_psi (on log l).")
-    critic_lr: float = Field(1e-2, gt=0, description="Step size of the outer critic Q_nu.")
     learn: bool = Field(True, description="Let the outer bandit move l; false keeps it fixed.")
 
 
@@ -105,10 +104,10 @@ class RewardConfig(_Section):
 class PerParameterConfig(_Section):
     noise: float = Field(0.05, gt=0, description="Std of the noisy value theta~_i of candidate i.")
     candidates: int = Field(
-        4, ge=1, description="Antithetic candidate pairs per parameter copy per step."
+        1, ge=1, description="Antithetic candidate pairs per parameter copy per step."
     )
     inner_steps: int = Field(
-        10, ge=1, description="Fine-tuning steps of each copy's reward functions per update."
+        5, ge=1, description="Fine-tuning steps of each copy's reward functions per update."
     )
     batch: int = Field(64, ge=1, description="Skills and replay transitions per copy per step.")
     copy_lr: float = Field(
@@ -117,9 +116,8 @@ class PerParameterConfig(_Section):
     copy_optimizer: Literal["adam", "sgd"] = Field(
         "adam", description="Update rule of the copies' fine-tuning."
     )
-    critic_lr: float = Field(0.05, gt=0, description="Step size of each inner critic Q_kappa_i.")
-    warm_start: bool = Field(
-        True, description="Start every copy from the shared reward functions at each update."
+    critic_lr: float = Field(
+        0.05, gt=0, description="Step size of each inner critic Q_kappa_i and of the side's Q_nu."
     )
 
 

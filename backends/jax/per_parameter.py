@@ -9,7 +9,7 @@ are stacked on one leading axis and ``jax.vmap``-ed; the whole update is one jit
 
 Per update:
 1. the shared reward functions take ``reward.inner_steps`` Eq.-7 steps at the current skillset;
-2. with ``warm_start`` every copy starts from them (its ``eps`` input weights at zero) and takes
+2. every copy starts from them (its ``eps`` input weights at zero) and takes
    ``per_parameter.inner_steps`` steps on its own antithetic candidate pairs ``+eps, -eps``,
    which share skills and latent noise (common random numbers);
 3. each step's candidate rewards ``R(s0, l~, theta~)`` train the copy's inner critic
