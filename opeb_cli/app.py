@@ -125,6 +125,7 @@ def evaluate(
         "primitive_steps": counters.get("primitive_steps"),
         "train_seconds": counters.get("train_seconds"),
         "backend": ckpt.meta.get("backend"),
+        "devices": counters.get("devices"),
         "env": skillset.env.name,
         "seed": seed,
         "samples": result.samples,
@@ -149,7 +150,7 @@ def evaluate(
         ("skills executed in training", _number(report["skills_executed"])),
         ("primitive steps in training", _number(report["primitive_steps"])),
         ("training wall time", _seconds(report["train_seconds"])),
-        ("backend", str(report["backend"])),
+        ("backend, devices", f"{report['backend']}, {report['devices'] or 'unknown'}"),
         ("environment", report["env"]),
         ("evaluation seed, samples", f"{seed}, {result.samples:,}"),
     ]

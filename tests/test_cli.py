@@ -229,7 +229,8 @@ def test_eval_json_prints_exactly_one_object(runner, make_checkpoint, monkeypatc
     report = json.loads(result.stdout)
     assert set(report) == {
         "nats", "stderr", "exp_nats", "h_z", "h_z_given_sn", "skills_executed",
-        "primitive_steps", "train_seconds", "backend", "env", "seed", "samples", "checkpoint",
+        "primitive_steps", "train_seconds", "backend", "devices", "env", "seed", "samples",
+        "checkpoint",
     }
     assert (report["seed"], report["skills_executed"], report["train_seconds"]) == (3, 192, 1.5)
 

@@ -30,6 +30,12 @@ class NonFiniteTrainingError(FloatingPointError):
     """A loss, parameter or environment output became NaN or infinite."""
 
 
+def describe_devices() -> str:
+    """The devices JAX trains on, for the record: e.g. ``1 x cpu``."""
+    devices = jax.devices()
+    return f"{len(devices)} x {devices[0].platform}"
+
+
 def make_problem(config: Config, env: Environment) -> objective.Problem:
     return objective.Problem(
         policy_sizes=tuple(policy_sizes(config, env.obs_dim, env.skill_dim, env.action_dim)),
@@ -97,6 +103,7 @@ class Learner:
             "skills_executed": 0,
             "primitive_steps": 0,
             "train_seconds": 0.0,
+            "devices": describe_devices(),
         }
         self.state = self._initial_state(init_opt)
         self._act = jax.jit(self._act_fn)
