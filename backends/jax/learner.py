@@ -24,6 +24,7 @@ from backends.jax.networks import CANDIDATE_FEATURES
 from backends.protocol import TrainingHooks
 from environments import Environment, NonFiniteActionError, get_environment
 from opeb_cli.config import Config, policy_sizes
+from opeb_cli.skillset import mlp_to_arrays
 
 
 class NonFiniteTrainingError(FloatingPointError):
@@ -76,9 +77,7 @@ def state_to_arrays(state: dict) -> dict[str, np.ndarray]:
         "reward.obs_std": np.asarray(state["obs_stats"][1]),
     }
     for name, layers in state["nets"].items():
-        for index, (weight, bias) in enumerate(layers):
-            arrays[f"reward.{name}.{index}.weight"] = np.asarray(weight)
-            arrays[f"reward.{name}.{index}.bias"] = np.asarray(bias)
+        arrays.update(mlp_to_arrays(layers, f"reward.{name}"))
     for name in ("s0", "a", "s_n", "size", "cursor"):
         arrays[f"replay.{name}"] = np.asarray(state["replay"][name])
     return arrays

@@ -83,14 +83,15 @@ def latent_of_states(problem: Problem, nets, s_n, obs_stats, cand):
     return _latent(problem, nets["abstraction"], (s_n - mean) / std, cand)
 
 
+def _kl_critic(problem: Problem, layers, a, cand) -> jax.Array:
+    """One KL critic's non-negative estimate for actions ``a``: ``[batch]``."""
+    x = _with_candidate(problem.scale_actions(a), cand)
+    return jax.nn.softplus(core.mlp_apply(layers, x, problem.reward_activation)[..., 0])
+
+
 def kl_critic_values(problem: Problem, kl_layers, a, cand) -> jax.Array:
     """Every ensemble member's KL estimate for actions ``a``: ``[members, batch]``."""
-    x = _with_candidate(problem.scale_actions(a), cand)
-
-    def one(layers):
-        return jax.nn.softplus(core.mlp_apply(layers, x, problem.reward_activation)[..., 0])
-
-    return jax.vmap(one)(kl_layers)
+    return jax.vmap(lambda layers: _kl_critic(problem, layers, a, cand))(kl_layers)
 
 
 def posterior_log_prob(problem: Problem, nets, a, u, side, latent_noise, cand) -> jax.Array:
@@ -157,10 +158,5 @@ def kl_critic_loss(problem: Problem, kl_layers, nets, a_rk, s_rk, obs_stats, kl_
             a_rk, s_rk, kl_noise
         )
     )
-    x = jax.vmap(lambda a: _with_candidate(problem.scale_actions(a), cand))(a_rk)
-
-    def one(layers, inputs):
-        return jax.nn.softplus(core.mlp_apply(layers, inputs, problem.reward_activation)[..., 0])
-
-    predictions = jax.vmap(one)(kl_layers, x)
+    predictions = jax.vmap(lambda layers, a: _kl_critic(problem, layers, a, cand))(kl_layers, a_rk)
     return jnp.mean((predictions - targets) ** 2), jnp.mean(targets)
