@@ -17,7 +17,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from backends import core
 from backends.core import count_parameters
 from backends.jax import networks, objective, pathwise, replay
 from backends.jax.networks import CANDIDATE_FEATURES
@@ -150,11 +149,9 @@ class Learner:
 
     def _store_and_measure_fn(self, state, a, s_n):
         cand = jnp.zeros((CANDIDATE_FEATURES,))
-        mean_p, log_std_p = objective.latent_of_actions(self.problem, state["nets"], a, cand)
-        mean_q, log_std_q = objective.latent_of_states(
-            self.problem, state["nets"], s_n, state["obs_stats"], cand
+        measured = objective.latent_kl(
+            self.problem, state["nets"], a, s_n, state["obs_stats"], cand
         )
-        measured = core.gaussian_kl(mean_p, log_std_p, mean_q, log_std_q)
         predicted = objective.kl_critic_values(self.problem, state["nets"]["kl_critic"], a, cand)
         s0 = jnp.broadcast_to(jnp.asarray(self.env.s0, jnp.float32), s_n.shape)
         buffer = replay.add(state["replay"], s0, a, s_n)

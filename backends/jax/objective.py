@@ -103,14 +103,21 @@ def posterior_log_prob(problem: Problem, nets, a, u, side, latent_noise, cand) -
     return core.skill_log_prob(unit, problem.skill_dim, side)
 
 
+def latent_kl(problem: Problem, nets, a, s_n, obs_stats, cand) -> jax.Array:
+    """Closed-form ``KL(p_eta(. | a) || p_alpha(. | s_n))`` per transition."""
+    mean_p, log_std_p = latent_of_actions(problem, nets, a, cand)
+    mean_q, log_std_q = latent_of_states(problem, nets, s_n, obs_stats, cand)
+    return core.gaussian_kl(mean_p, log_std_p, mean_q, log_std_q)
+
+
 def replay_kl(problem: Problem, nets, a_r, s_r, obs_stats, kl_noise, cand) -> jax.Array:
-    """``KL(p_eta(. | a) || p_alpha(. | s_n))`` per replay transition (Eq. 7's second term)."""
+    """Eq. 7's second term per replay transition, closed-form or the paper's one sample."""
+    if problem.kl_estimator != "one-sample":
+        return latent_kl(problem, nets, a_r, s_r, obs_stats, cand)
     mean_p, log_std_p = latent_of_actions(problem, nets, a_r, cand)
     mean_q, log_std_q = latent_of_states(problem, nets, s_r, obs_stats, cand)
-    if problem.kl_estimator == "one-sample":
-        sample = mean_p + jnp.exp(log_std_p) * kl_noise
-        return core.gaussian_kl_one_sample(sample, mean_p, log_std_p, mean_q, log_std_q)
-    return core.gaussian_kl(mean_p, log_std_p, mean_q, log_std_q)
+    sample = mean_p + jnp.exp(log_std_p) * kl_noise
+    return core.gaussian_kl_one_sample(sample, mean_p, log_std_p, mean_q, log_std_q)
 
 
 def ensemble_std(values: jax.Array) -> jax.Array:
@@ -120,35 +127,43 @@ def ensemble_std(values: jax.Array) -> jax.Array:
     return jnp.sqrt(jnp.var(values, axis=0) + 1e-8)
 
 
+def kl_penalty(problem: Problem, values: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The ensemble's mean KL prediction, and what the skillset pays: mean + pessimism x std."""
+    kl_mean = jnp.mean(values, axis=0)
+    penalty = jnp.mean(kl_mean + problem.kl_pessimism * ensemble_std(values))
+    return jnp.mean(kl_mean), penalty
+
+
 def skillset_reward(problem: Problem, nets, theta, log_side, u, latent_noise, cand) -> dict:
     """The reward ``R(s0, l, theta)`` of a skillset and its terms, on one batch of skills ``u``."""
     side = jnp.exp(log_side)
     a = problem.actions(theta, side * u)
     log_q = jnp.mean(posterior_log_prob(problem, nets, a, u, side, latent_noise, cand))
-    values = kl_critic_values(problem, nets["kl_critic"], a, cand)
-    kl_mean = jnp.mean(values, axis=0)
-    kl_std = ensemble_std(values)
-    kl_pred = jnp.mean(kl_mean)
-    kl_penalty = jnp.mean(kl_mean + problem.kl_pessimism * kl_std)
+    kl_pred, kl_penalty_value = kl_penalty(
+        problem, kl_critic_values(problem, nets["kl_critic"], a, cand)
+    )
     h_z = core.skill_entropy(problem.skill_dim, side)
     return {
-        "reward": core.reward(h_z, log_q, kl_penalty),
+        "reward": core.reward(h_z, log_q, kl_penalty_value),
         "h_z": h_z,
         "log_q": log_q,
         "kl_pred": kl_pred,
-        "kl_penalty": kl_penalty,
+        "kl_penalty": kl_penalty_value,
     }
 
 
 def reward_function_loss(
     problem: Problem, nets, theta, log_side, u, latent_noise, a_r, s_r, obs_stats, kl_noise, cand
 ):
-    """Minus Eq. 7 for the latent model, abstraction and posterior; the skillset is held fixed."""
+    """Minus Eq. 7 for the latent model, abstraction and posterior; the skillset is held fixed.
+
+    The terms returned beside it include the candidate skillset's actions ``a``.
+    """
     side = jnp.exp(log_side)
     a = problem.actions(theta, side * u)
     log_q = jnp.mean(posterior_log_prob(problem, nets, a, u, side, latent_noise, cand))
     kl = jnp.mean(replay_kl(problem, nets, a_r, s_r, obs_stats, kl_noise, cand))
-    return -core.reward_function_objective(log_q, kl), {"log_q": log_q, "kl_replay": kl}
+    return -core.reward_function_objective(log_q, kl), {"log_q": log_q, "kl_replay": kl, "a": a}
 
 
 def kl_critic_loss(problem: Problem, kl_layers, nets, a_rk, s_rk, obs_stats, kl_noise, cand):

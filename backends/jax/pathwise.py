@@ -43,25 +43,8 @@ def skillset_step(problem, config: Config, policy_opt, side_opt, state: dict, ke
     (_, terms), (g_theta, g_side) = jax.value_and_grad(neg_reward, has_aux=True)(
         (state["theta"], state["log_side"])
     )
-    updates, policy_state = policy_opt.update(g_theta, state["policy_opt"], state["theta"])
-    theta = optax.apply_updates(state["theta"], updates)
-    log_side = state["log_side"]
-    side_state = state["side_opt"]
-    if config.skill_side.learn:
-        side_updates, side_state = side_opt.update(g_side, side_state, log_side)
-        log_side = jnp.clip(
-            log_side + side_updates,
-            jnp.log(config.skill_side.minimum),
-            jnp.log(config.skill_side.maximum),
-        )
     terms = {**terms, "grad_norm_theta": jnp.linalg.norm(g_theta), "grad_log_side": g_side}
-    return {
-        **state,
-        "theta": theta,
-        "log_side": log_side,
-        "policy_opt": policy_state,
-        "side_opt": side_state,
-    }, terms
+    return steps.descend_skillset(config, policy_opt, side_opt, state, g_theta, g_side), terms
 
 
 def make_update(problem, config: Config):

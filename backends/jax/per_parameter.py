@@ -84,18 +84,13 @@ def make_update(problem, config: Config):
             th, ls = candidate(theta, log_side, index, e)
             cand = jnp.reshape(e, (CANDIDATE_FEATURES,))
             full = {**params, "kl_critic": kl_layers}
-            side = jnp.exp(ls)
-            a = problem.actions(th, side * u)
-            log_q = jnp.mean(
-                objective.posterior_log_prob(problem, full, a, u, side, latent_noise, cand)
+            neg_j, terms = objective.reward_function_loss(
+                problem, full, th, ls, u, latent_noise, a_r, s_r, obs_stats, kl_noise, cand
             )
-            kl = jnp.mean(objective.replay_kl(problem, full, a_r, s_r, obs_stats, kl_noise, cand))
-            values = objective.kl_critic_values(problem, kl_layers, a, cand)
-            penalty = jnp.mean(values) + problem.kl_pessimism * jnp.mean(
-                objective.ensemble_std(values)
-            )
-            value = core.reward(core.skill_entropy(skill_dim, side), log_q, penalty)
-            return -core.reward_function_objective(log_q, kl), value
+            values = objective.kl_critic_values(problem, kl_layers, terms["a"], cand)
+            _, penalty = objective.kl_penalty(problem, values)
+            h_z = core.skill_entropy(skill_dim, jnp.exp(ls))
+            return neg_j, core.reward(h_z, terms["log_q"], penalty)
 
         def loss(params):
             losses, rewards = jax.vmap(lambda e: candidate_terms(params, e))(eps_all)
@@ -107,8 +102,17 @@ def make_update(problem, config: Config):
         trainable = optax.apply_updates(trainable, updates)
 
         kl_layers, kl_opt, _ = steps.kl_critic_step(
-            problem, copy_kl_optimiser, trainable, kl_layers, kl_opt, (k_kr, k_kn), buffer,
-            obs_stats, jnp.reshape(eps[0], (CANDIDATE_FEATURES,)), batch, latent_dim,
+            problem,
+            copy_kl_optimiser,
+            trainable,
+            kl_layers,
+            kl_opt,
+            (k_kr, k_kn),
+            buffer,
+            obs_stats,
+            jnp.reshape(eps[0], (CANDIDATE_FEATURES,)),
+            batch,
+            latent_dim,
         )
 
         rewards = jax.lax.stop_gradient(rewards)
@@ -162,7 +166,7 @@ def make_update(problem, config: Config):
         )(state["theta"])
 
     def update(state, key):
-        k_shared, k_copies, k_path = jax.random.split(key, 3)
+        k_shared, k_copies, k_path, k_report = jax.random.split(key, 4)
         state, shared_metrics = shared_round(state, k_shared)
         state, copy_metrics = copies_round(state, k_copies)
         gradient = state["kappa"][:, 1] / scales
@@ -171,27 +175,19 @@ def make_update(problem, config: Config):
         cosine = jnp.dot(g_theta, reference) / (
             jnp.linalg.norm(g_theta) * jnp.linalg.norm(reference) + 1e-12
         )
-        updates, policy_state = policy_opt.update(-g_theta, state["policy_opt"], state["theta"])
-        theta = optax.apply_updates(state["theta"], updates)
-        log_side, side_state = state["log_side"], state["side_opt"]
-        if config.skill_side.learn:
-            side_updates, side_state = side_opt.update(-g_side, side_state, log_side)
-            log_side = jnp.clip(
-                log_side + side_updates,
-                jnp.log(config.skill_side.minimum),
-                jnp.log(config.skill_side.maximum),
-            )
+        new_state = steps.descend_skillset(config, policy_opt, side_opt, state, -g_theta, -g_side)
         slopes = copy_metrics["slope"][:, :n_theta]
         snr = jnp.abs(jnp.mean(slopes, axis=0)) / (
             jnp.std(slopes, axis=0) / jnp.sqrt(slopes.shape[0]) + 1e-12
         )
+        k_u, k_e = jax.random.split(k_report)
         reward_terms = objective.skillset_reward(
             problem,
-            state["nets"],
-            theta,
-            log_side,
-            jax.random.uniform(k_path, (config.reward.batch, skill_dim)) - 0.5,
-            jax.random.normal(k_path, (config.reward.batch, latent_dim)),
+            new_state["nets"],
+            new_state["theta"],
+            new_state["log_side"],
+            jax.random.uniform(k_u, (config.reward.batch, skill_dim)) - 0.5,
+            jax.random.normal(k_e, (config.reward.batch, latent_dim)),
             jnp.zeros((CANDIDATE_FEATURES,)),
         )
         metrics = {
@@ -203,13 +199,7 @@ def make_update(problem, config: Config):
             "grad_norm_theta": jnp.linalg.norm(g_theta),
             "grad_log_side": g_side,
         }
-        return {
-            **state,
-            "theta": theta,
-            "log_side": log_side,
-            "policy_opt": policy_state,
-            "side_opt": side_state,
-        }, metrics
+        return new_state, metrics
 
     def init_opt(nets, theta, log_side):
         return {

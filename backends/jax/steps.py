@@ -58,8 +58,17 @@ def reward_function_step(
     trainable = optax.apply_updates(trainable, updates)
 
     kl_layers, kl_opt, (kl_loss, kl_target) = kl_critic_step(
-        problem, kl_optimiser, trainable, kl_layers, kl_opt, (k_kr, k_kn), buffer, obs_stats,
-        cand, batch, latent_dim,
+        problem,
+        kl_optimiser,
+        trainable,
+        kl_layers,
+        kl_opt,
+        (k_kr, k_kn),
+        buffer,
+        obs_stats,
+        cand,
+        batch,
+        latent_dim,
     )
     metrics = {
         "objective": -neg_j,
@@ -137,6 +146,26 @@ def init_reward_opt_state(
 ) -> tuple:
     trainable, kl_layers = split_nets(nets)
     return optimiser.init(trainable), kl_optimiser.init(kl_layers)
+
+
+def descend_skillset(config, policy_opt, side_opt, state: dict, g_theta, g_side) -> dict:
+    """One optimiser step of ``theta`` and (when learned) ``log l`` along a loss gradient."""
+    updates, policy_state = policy_opt.update(g_theta, state["policy_opt"], state["theta"])
+    log_side, side_state = state["log_side"], state["side_opt"]
+    if config.skill_side.learn:
+        side_updates, side_state = side_opt.update(g_side, side_state, log_side)
+        log_side = jnp.clip(
+            log_side + side_updates,
+            jnp.log(config.skill_side.minimum),
+            jnp.log(config.skill_side.maximum),
+        )
+    return {
+        **state,
+        "theta": optax.apply_updates(state["theta"], updates),
+        "log_side": log_side,
+        "policy_opt": policy_state,
+        "side_opt": side_state,
+    }
 
 
 def mean_metrics(metrics: dict) -> dict:
