@@ -6,13 +6,13 @@ diagonal-Gaussian posterior ``q(z | s_n)`` on the 70% (keeping the parameters th
 the 10%), and report ``I^V = H(Z) + mean log q(z | s_n)`` on the held-out 20%. Nothing of the
 learner's own reward functions is used, so no method grades itself.
 
-JAX and optax are imported inside the functions that fit the posterior, so importing this module
-(and ``opeb --help``) needs neither.
+The posterior is fitted by the backend named in ``score_samples`` (``backends.<name>.posterior``,
+imported only then), so importing this module (and ``opeb --help``) needs neither JAX nor torch.
 """
 
 from __future__ import annotations
 
-import functools
+import importlib
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -20,11 +20,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from backends import core
 from environments import Environment
 
-HIDDEN = (256, 256, 256)
-LEARNING_RATE = 1e-3
 BATCH = 512
 EVAL_EVERY = 200
 FIT_STEPS = 4000
@@ -124,13 +121,17 @@ def write_samples(path: str | Path, samples: Samples) -> Path:
     return path
 
 
-def evaluate_skillset(skillset: SkillsetLike, samples: int = 50_000, seed: int = 0) -> EvalResult:
+def evaluate_skillset(
+    skillset: SkillsetLike, samples: int = 50_000, seed: int = 0, backend: str = "jax"
+) -> EvalResult:
     """The full protocol: ``samples`` fresh skills, scored with a freshly fitted posterior."""
     data = collect_samples(skillset, samples, seed)
-    return score_samples(data.z, data.s_n, data.l, skillset.env.skill_dim, seed)
+    return score_samples(data.z, data.s_n, data.l, skillset.env.skill_dim, seed, backend=backend)
 
 
-def quick_evaluate(skillset: SkillsetLike, samples: int, seed: int) -> EvalResult:
+def quick_evaluate(
+    skillset: SkillsetLike, samples: int, seed: int, backend: str = "jax"
+) -> EvalResult:
     """The same protocol with a short posterior fit: a cheap point of a training-time curve."""
     data = collect_samples(skillset, samples, seed)
     return score_samples(
@@ -141,6 +142,7 @@ def quick_evaluate(skillset: SkillsetLike, samples: int, seed: int) -> EvalResul
         seed,
         steps=QUICK_FIT_STEPS,
         batch=QUICK_BATCH,
+        backend=backend,
     )
 
 
@@ -155,12 +157,14 @@ def score_samples(
     batch: int = BATCH,
     eval_every: int = EVAL_EVERY,
     image: bool = False,
+    backend: str = "jax",
 ) -> EvalResult:
     """``I^V = H(Z) + mean log q(z | s_n)`` on the held-out 20% of ``(z, s_n)``.
 
     ``side`` is the skill cube's ``l``; the posterior models ``u = z / l``, so
     ``log q(z | s_n) = log q(u | s_n) - d log l``. The split, the initial weights and the
     minibatches all follow from ``seed``, so a seed gives the same nats on the same backend.
+    ``backend`` names the framework that fits the posterior (``jax`` or ``torch``).
     ``image=True`` (or observations wider than 64 values) needs the convolutional posterior,
     which is not implemented yet.
     """
@@ -169,11 +173,12 @@ def score_samples(
     mean, std = standardisation(s_n[train])
     x = (s_n - mean) / std
     u = (z / side).astype(np.float32)
-    params, best_step = _fit_posterior(
+    fitter = _posterior_fitter(backend)
+    fitted = fitter.fit_posterior(
         (x[train], u[train]), (x[valid], u[valid]), seed, steps, batch, eval_every
     )
     h_z = skill_dim * math.log(side)
-    log_q = _log_prob(params, x[test], u[test]) - h_z
+    log_q = fitted.log_prob(x[test], u[test]) - h_z
     per_sample = h_z + log_q
     nats = float(np.mean(per_sample))
     return EvalResult(
@@ -185,7 +190,7 @@ def score_samples(
         samples=len(z),
         seed=seed,
         fit_steps=steps,
-        best_step=best_step,
+        best_step=fitted.best_step,
         test_index=test,
         test_log_q=log_q,
     )
@@ -227,96 +232,18 @@ def standardisation(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean.astype(np.float32), np.where(std > 1e-8, std, 1.0).astype(np.float32)
 
 
-def _fit_posterior(
-    train: tuple[np.ndarray, np.ndarray],
-    valid: tuple[np.ndarray, np.ndarray],
-    seed: int,
-    steps: int,
-    batch: int,
-    eval_every: int,
-) -> tuple[list[tuple[np.ndarray, np.ndarray]], int]:
-    """Adam on ``-log q(u | x)``; the parameters with the best validation score, and their step."""
-    import jax
+def _posterior_fitter(backend: str) -> Any:
+    """The module ``backends.<backend>.posterior``, which offers ``fit_posterior``."""
+    from backends import BACKENDS, BackendUnavailableError
 
-    sizes = (train[0].shape[1], *HIDDEN, 2 * train[1].shape[1])
-    tools = _fit_tools(batch)
-    params, opt_state, data_key = tools.init(jax.random.PRNGKey(seed), sizes)
-    best, best_score, best_step, done = params, -math.inf, 0, 0
-    chunks = _chunks(steps, eval_every)
-    for chunk, chunk_key in zip(chunks, jax.random.split(data_key, len(chunks))):
-        params, opt_state = tools.run(params, opt_state, chunk_key, *train, chunk)
-        done += chunk
-        score = float(tools.mean_log_prob(params, *valid))
-        if score > best_score:
-            best, best_score, best_step = params, score, done
-    return jax.tree_util.tree_map(np.asarray, best), best_step
-
-
-def _chunks(steps: int, every: int) -> list[int]:
-    return [every] * (steps // every) + ([steps % every] if steps % every else [])
-
-
-def _init_mlp(key: Any, sizes: tuple[int, ...]) -> list[tuple[Any, Any]]:
-    """Weights and biases uniform in ``+-1/sqrt(fan_in)``.
-
-    Measured: with zero biases the ReLU kinks all start at the origin and the hand-made
-    four-rooms skillset needs two to three times as many steps to reach its score.
-    """
-    import jax
-
-    layers = []
-    keys = jax.random.split(key, 2 * (len(sizes) - 1))
-    for index, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
-        bound = 1.0 / math.sqrt(n_in)
-        weight = jax.random.uniform(keys[2 * index], (n_in, n_out), minval=-bound, maxval=bound)
-        bias = jax.random.uniform(keys[2 * index + 1], (n_out,), minval=-bound, maxval=bound)
-        layers.append((weight, bias))
-    return layers
-
-
-def _log_prob(params: Any, x: Any, u: Any) -> Any:
-    """Per-sample ``log q(u | x)`` of the posterior network."""
-    mean, log_std = core.gaussian_head(core.mlp_apply(params, x, "relu"))
-    return core.gaussian_log_prob(u, mean, log_std)
-
-
-@dataclass(frozen=True)
-class _FitTools:
-    init: Any
-    run: Any
-    mean_log_prob: Any
-
-
-@functools.cache
-def _fit_tools(batch: int) -> _FitTools:
-    """The jitted initialisation, training chunk and validation score, built once per batch."""
-    import jax
-    import jax.numpy as jnp
-    import optax
-
-    optimizer = optax.adam(LEARNING_RATE)
-
-    @functools.partial(jax.jit, static_argnums=1)
-    def init(key: Any, sizes: tuple[int, ...]) -> Any:
-        init_key, data_key = jax.random.split(key)
-        params = _init_mlp(init_key, sizes)
-        return params, optimizer.init(params), data_key
-
-    def loss(params: Any, x: Any, u: Any) -> Any:
-        return -jnp.mean(_log_prob(params, x, u))
-
-    def step(carry: Any, key: Any, x: Any, u: Any) -> tuple[Any, None]:
-        params, opt_state = carry
-        index = jax.random.randint(key, (batch,), 0, x.shape[0])
-        grads = jax.grad(loss)(params, x[index], u[index])
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return (optax.apply_updates(params, updates), opt_state), None
-
-    @functools.partial(jax.jit, static_argnums=5)
-    def run(params: Any, opt_state: Any, key: Any, x: Any, u: Any, n_steps: int) -> Any:
-        body = functools.partial(step, x=x, u=u)
-        carry, _ = jax.lax.scan(body, (params, opt_state), jax.random.split(key, n_steps))
-        return carry
-
-    mean_log_prob = jax.jit(lambda params, x, u: jnp.mean(_log_prob(params, x, u)))
-    return _FitTools(init=init, run=run, mean_log_prob=mean_log_prob)
+    if backend not in BACKENDS:
+        raise BackendUnavailableError(
+            f"unknown backend {backend!r}; choose one of: {', '.join(BACKENDS)}"
+        )
+    try:
+        return importlib.import_module(f"backends.{backend}.posterior")
+    except ModuleNotFoundError as error:
+        raise BackendUnavailableError(
+            f"evaluating with {backend!r} needs {error.name!r}, which is not installed; "
+            f"install it with: pip install -e '.[{backend}]'"
+        ) from None
