@@ -8,8 +8,13 @@ from __future__ import annotations
 
 from environments.base import Environment, NoiseSpec, NonFiniteActionError
 from environments.four_rooms import FOUR_ROOMS
+from environments.four_rooms_pick_place import FOUR_ROOMS_PICK_PLACE
+from environments.qr_nav import QR_NAV
+from environments.qr_pick_place import QR_PICK_PLACE
 
-_REGISTRY: dict[str, Environment] = {env.name: env for env in (FOUR_ROOMS,)}
+_REGISTRY: dict[str, Environment] = {
+    env.name: env for env in (FOUR_ROOMS, FOUR_ROOMS_PICK_PLACE, QR_NAV, QR_PICK_PLACE)
+}
 
 
 class UnknownEnvironmentError(KeyError):

@@ -50,6 +50,7 @@ class Environment:
     noise: dict[str, NoiseSpec]
     rollout: Callable[[Any, dict[str, Any]], tuple[Any, Any]] = field(repr=False)
     truth_labels: tuple[str, ...] = ()
+    image_shape: tuple[int, int, int] | None = None  # (rows, cols, channels) of an image s_n
 
     @property
     def primitive_dim(self) -> int:
