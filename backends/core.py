@@ -19,7 +19,7 @@ The reward of a skillset (paper Eq. 6 with Eq. 14, keeping ``H(Z | l)``) is
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from array_api_compat import array_namespace
@@ -96,6 +96,52 @@ def _activate(xp: Any, h: Array, activation: str) -> Array:
     if activation == "elu":
         return xp.where(h > 0, h, xp.exp(xp.minimum(h, 0.0)) - 1.0)
     raise ValueError(f"unknown activation {activation!r}")
+
+
+def _identity(x: Array) -> Array:
+    return x
+
+
+def spatial_soft_argmax(
+    maps: Array, rows: int, cols: int, detach: Callable[[Array], Array] = _identity
+) -> Array:
+    """Feature maps ``[batch, rows * cols, C]`` to expected coordinates ``[batch, 2C]``.
+
+    Each channel's softmax over the pixels (row-major) weighs the pixel coordinates in [-1, 1]
+    (column: x, row: y); the output holds the C x-coordinates, then the C y-coordinates.
+    ``detach`` is the framework's stop-gradient: the softmax does not depend on the shift by the
+    maximum, and differentiating through that maximum doubles the encoder's cost (measured).
+    """
+    xp = array_namespace(maps)
+    shifted = maps - detach(xp.max(maps, axis=1, keepdims=True))
+    weights = xp.exp(shifted)
+    weights = weights / xp.sum(weights, axis=1, keepdims=True)
+    xs = xp.linspace(-1.0, 1.0, cols, dtype=maps.dtype)
+    ys = xp.linspace(-1.0, 1.0, rows, dtype=maps.dtype)
+    grid_x = xp.reshape(xp.broadcast_to(xs[None, :], (rows, cols)), (1, rows * cols, 1))
+    grid_y = xp.reshape(xp.broadcast_to(ys[:, None], (rows, cols)), (1, rows * cols, 1))
+    return xp.concat([xp.sum(weights * grid_x, axis=1), xp.sum(weights * grid_y, axis=1)], axis=-1)
+
+
+def pixel_encoder_apply(
+    params: MLPParams,
+    x: Array,
+    image_shape: Sequence[int],
+    activation: str = "relu",
+    detach: Callable[[Array], Array] = _identity,
+) -> Array:
+    """Flat images ``[batch, rows * cols * channels]`` to feature coordinates ``[batch, 2C]``.
+
+    A pointwise convolutional encoder: the dense ``(W, b)`` layers act on every pixel's channels
+    (1x1 convolutions, the activation after each), then :func:`spatial_soft_argmax` gives each
+    output channel's expected position. It finds sprites told apart by colour on any background.
+    """
+    xp = array_namespace(x)
+    rows, cols, channels = (int(n) for n in image_shape)
+    h = xp.reshape(x, (x.shape[0], rows * cols, channels))
+    for weight, bias in params:
+        h = _activate(xp, h @ weight + bias, activation)
+    return spatial_soft_argmax(h, rows, cols, detach)
 
 
 def gaussian_head(out: Array) -> tuple[Array, Array]:

@@ -6,13 +6,14 @@ overrides. Names are plain words; the docstrings map them to the paper's symbols
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # NaN and infinity are refused everywhere: no setting of a run means "unbounded" by them.
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class BudgetConfig(_Section):
@@ -128,6 +129,12 @@ class LoggingConfig(_Section):
     )
     quick_eval_samples: int = Field(10000, ge=100, description="Fresh skills in a quick I^V check.")
     checkpoint_every: int = Field(50, ge=1, description="Updates between checkpoints.")
+    keep_checkpoints: int = Field(
+        3,
+        ge=1,
+        description="Checkpoints a run folder keeps: run.ckpt, the latest, and the ones before "
+        "it in checkpoints/update-NNNNNN.ckpt.",
+    )
 
 
 class Config(_Section):
@@ -140,7 +147,9 @@ class Config(_Section):
     estimator: Literal["pathwise", "per-parameter"] = Field(
         "pathwise", description="How the skillset's gradient is estimated (see algorithm.md)."
     )
-    seed: int = Field(0, ge=0, description="Seed of every random draw in training.")
+    seed: int = Field(
+        0, ge=0, le=2**32 - 1, description="Seed of every random draw in training (32 bits)."
+    )
     budget: BudgetConfig = BudgetConfig()
     interaction: InteractionConfig = InteractionConfig()
     policy: PolicyConfig = PolicyConfig()
@@ -151,5 +160,37 @@ class Config(_Section):
 
 
 def policy_sizes(config: Config, obs_dim: int, skill_dim: int, action_dim: int) -> list[int]:
-    """Layer widths of the policy network: ``[obs_dim + skill_dim, *hidden, action_dim]``."""
+    """Layer widths of the policy network: ``[obs_dim + skill_dim, *hidden, action_dim]``.
+
+    ``obs_dim`` is the width of the policy's start-state input (see :func:`policy_start_input`).
+    """
     return [obs_dim + skill_dim, *config.policy.hidden, action_dim]
+
+
+def policy_sizes_of(config: Config, env: Any) -> list[int]:
+    """The policy's layer widths for environment ``env`` (start-state input included)."""
+    return policy_sizes(config, len(policy_start_input(env)), env.skill_dim, env.action_dim)
+
+
+ENCODER_CHANNELS = (16, 16)
+
+
+def policy_start_input(env: Any) -> tuple[float, ...]:
+    """What the policy reads of the start state: ``s0``, or nothing when ``s0`` is an image.
+
+    With one start state ``s0`` only adds a constant to the first layer; for an image it would
+    also add ``507 x hidden`` parameters (and as many parameter-specific copies) that do nothing
+    a bias does not, so image tasks condition the policy on the skill alone.
+    """
+    return () if env.image_shape is not None else tuple(env.s0)
+
+
+def abstraction_encoder_sizes(env: Any) -> list[int]:
+    """Widths of the abstraction's pointwise image encoder, ``[]`` for a low-dimensional ``s_n``.
+
+    Its output, the soft-argmax coordinates of the last layer's channels (``2 x 16`` values),
+    is the abstraction MLP's input (see :func:`backends.core.pixel_encoder_apply`).
+    """
+    if env.image_shape is None:
+        return []
+    return [env.image_shape[2], *ENCODER_CHANNELS]

@@ -28,7 +28,6 @@ FIT_STEPS = 4000
 QUICK_FIT_STEPS = 2000
 QUICK_BATCH = 512
 SPLIT = (0.7, 0.1, 0.2)
-MAX_LOW_DIM_OBS = 64
 STREAM_TAG = 0x0E7A1  # keeps the protocol's NumPy streams apart from any training generator
 
 
@@ -126,7 +125,10 @@ def evaluate_skillset(
 ) -> EvalResult:
     """The full protocol: ``samples`` fresh skills, scored with a freshly fitted posterior."""
     data = collect_samples(skillset, samples, seed)
-    return score_samples(data.z, data.s_n, data.l, skillset.env.skill_dim, seed, backend=backend)
+    env = skillset.env
+    return score_samples(
+        data.z, data.s_n, data.l, env.skill_dim, seed, image_shape=env.image_shape, backend=backend
+    )
 
 
 def quick_evaluate(
@@ -142,6 +144,7 @@ def quick_evaluate(
         seed,
         steps=QUICK_FIT_STEPS,
         batch=QUICK_BATCH,
+        image_shape=skillset.env.image_shape,
         backend=backend,
     )
 
@@ -156,7 +159,7 @@ def score_samples(
     steps: int = FIT_STEPS,
     batch: int = BATCH,
     eval_every: int = EVAL_EVERY,
-    image: bool = False,
+    image_shape: tuple[int, int, int] | None = None,
     backend: str = "jax",
 ) -> EvalResult:
     """``I^V = H(Z) + mean log q(z | s_n)`` on the held-out 20% of ``(z, s_n)``.
@@ -165,17 +168,23 @@ def score_samples(
     ``log q(z | s_n) = log q(u | s_n) - d log l``. The split, the initial weights and the
     minibatches all follow from ``seed``, so a seed gives the same nats on the same backend.
     ``backend`` names the framework that fits the posterior (``jax`` or ``torch``).
-    ``image=True`` (or observations wider than 64 values) needs the convolutional posterior,
-    which is not implemented yet.
+    ``image_shape`` (rows, cols, channels) marks ``s_n`` as flattened images: the posterior then
+    reads them through a convolutional encoder with a spatial soft-argmax.
     """
-    z, s_n = _check_inputs(z, s_n, side, skill_dim, image)
+    z, s_n = _check_inputs(z, s_n, side, skill_dim, image_shape)
     train, valid, test = split_indices(len(z), seed)
     mean, std = standardisation(s_n[train])
     x = (s_n - mean) / std
     u = (z / side).astype(np.float32)
     fitter = _posterior_fitter(backend)
     fitted = fitter.fit_posterior(
-        (x[train], u[train]), (x[valid], u[valid]), seed, steps, batch, eval_every
+        (x[train], u[train]),
+        (x[valid], u[valid]),
+        seed,
+        steps,
+        batch,
+        eval_every,
+        image_shape=image_shape,
     )
     h_z = skill_dim * math.log(side)
     log_q = fitted.log_prob(x[test], u[test]) - h_z
@@ -197,7 +206,7 @@ def score_samples(
 
 
 def _check_inputs(
-    z: np.ndarray, s_n: np.ndarray, side: float, skill_dim: int, image: bool
+    z: np.ndarray, s_n: np.ndarray, side: float, skill_dim: int, image_shape: Any
 ) -> tuple[np.ndarray, np.ndarray]:
     z = np.asarray(z, dtype=np.float32)
     s_n = np.asarray(s_n, dtype=np.float32)
@@ -205,10 +214,10 @@ def _check_inputs(
         raise ValueError(
             f"need z [N, {skill_dim}] and s_n [N, obs_dim]; got {z.shape} and {s_n.shape}"
         )
-    if image or s_n.shape[1] > MAX_LOW_DIM_OBS:
-        raise NotImplementedError(
-            f"the image posterior (convolutional encoder with a spatial soft-argmax) is not "
-            f"implemented yet; observations of {s_n.shape[1]} values cannot be scored"
+    if image_shape is not None and math.prod(image_shape) != s_n.shape[1]:
+        raise ValueError(
+            f"images of shape {tuple(image_shape)} need {math.prod(image_shape)} values per "
+            f"observation; got {s_n.shape[1]}"
         )
     if not side > 0:
         raise ValueError(f"the skill side must be positive, got {side}")

@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from backends import core
-from environments import Environment, get_environment
+from environments import Environment, UnknownEnvironmentError, get_environment, names
 from opeb_cli.checkpoint import Checkpoint, CheckpointError
-from opeb_cli.config import Config, policy_sizes
+from opeb_cli.config import Config, policy_sizes_of, policy_start_input
 
 
 def mlp_from_arrays(
@@ -61,17 +61,33 @@ class Skillset:
     @classmethod
     def from_checkpoint(cls, checkpoint: Checkpoint) -> Skillset:
         config = Config.model_validate(checkpoint.config)
-        env = get_environment(config.env)
+        try:
+            env = get_environment(config.env)
+        except UnknownEnvironmentError:
+            raise CheckpointError(
+                f"checkpoint of environment {config.env!r}, which this opeb does not have "
+                f"(it has: {', '.join(names())})"
+            ) from None
         try:
             theta = checkpoint.arrays["policy.theta"].astype(np.float32)
             side = float(np.exp(checkpoint.arrays["skill_side.log_side"]).item())
         except KeyError as missing:
             raise CheckpointError(f"checkpoint lacks the array {missing}") from None
+        except (TypeError, ValueError):
+            raise CheckpointError(
+                "checkpoint's policy.theta or skill_side.log_side is not a numeric array"
+            ) from None
+        sizes = policy_sizes_of(config, env)
+        if theta.shape != (core.count_parameters(sizes),):
+            raise CheckpointError(
+                f"checkpoint's policy.theta has shape {list(theta.shape)}; a {config.env} policy "
+                f"of sizes {sizes} has {core.count_parameters(sizes)} parameters"
+            )
         return cls(env=env, config=config, theta=theta, side=side, arrays=checkpoint.arrays)
 
     @property
     def sizes(self) -> list[int]:
-        return policy_sizes(self.config, self.env.obs_dim, self.env.skill_dim, self.env.action_dim)
+        return policy_sizes_of(self.config, self.env)
 
     def sample_skills(self, rng: np.random.Generator, n: int) -> np.ndarray:
         """``n`` skills uniform on the cube ``[-l/2, l/2]^d``."""
@@ -84,7 +100,7 @@ class Skillset:
             core.policy_actions(
                 self.theta,
                 self.sizes,
-                np.asarray(self.env.s0, dtype=np.float32),
+                np.asarray(policy_start_input(self.env), dtype=np.float32),
                 np.asarray(z, dtype=np.float32),
                 self.env.action_low,
                 self.env.action_high,
@@ -113,7 +129,11 @@ class Skillset:
     def decode_states(self, s_n: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Skills sampled from ``q_phi(z | z_n)``, ``z_n ~ p_alpha(z_n | s_n)``."""
         mean, std = self.arrays["reward.obs_mean"], self.arrays["reward.obs_std"]
-        z_n = self._sample_gaussian("reward.abstraction", (s_n - mean) / std, rng, latent=True)
+        x = (s_n - mean) / std
+        if self.env.image_shape is not None:
+            encoder = mlp_from_arrays(self.arrays, "reward.abstraction_encoder")
+            x = core.pixel_encoder_apply(encoder, x.astype(np.float32), self.env.image_shape)
+        z_n = self._sample_gaussian("reward.abstraction", x, rng, latent=True)
         return self._decode(z_n, rng)
 
     def decode_actions(self, a: np.ndarray, rng: np.random.Generator) -> np.ndarray:

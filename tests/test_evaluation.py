@@ -99,10 +99,12 @@ def test_summary_is_plain_json() -> None:
     assert result.test_log_q.shape == result.test_index.shape == (40,)
 
 
-def test_image_observations_are_not_scored_yet() -> None:
+def test_images_of_the_wrong_shape_are_refused() -> None:
     z = np.zeros((100, 2), dtype=np.float32)
-    with pytest.raises(NotImplementedError, match="soft-argmax"):
-        evaluation.score_samples(z, np.zeros((100, 507), dtype=np.float32), 1.0, 2, seed=0)
+    with pytest.raises(ValueError, match="507"):
+        evaluation.score_samples(
+            z, np.zeros((100, 500), dtype=np.float32), 1.0, 2, seed=0, image_shape=(13, 13, 3)
+        )
 
 
 def test_split_is_seventy_ten_twenty_and_disjoint() -> None:

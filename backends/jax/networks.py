@@ -42,12 +42,23 @@ def init_reward_networks(
     latent_dim: int,
     hidden: list[int],
     kl_critics: int,
+    encoder_sizes: list[int] | None = None,
 ) -> dict:
-    """The four reward networks: latent model, abstraction, posterior, KL-critic ensemble."""
-    k_eta, k_alpha, k_phi, k_gamma = jax.random.split(key, 4)
+    """The four reward networks: latent model, abstraction, posterior, KL-critic ensemble.
+
+    With ``encoder_sizes`` (image observations) the abstraction reads ``s_n`` through a
+    pointwise image encoder ``abstraction_encoder`` of those widths, whose soft-argmax
+    coordinates (twice its last width) replace the observation as the abstraction's input.
+    """
+    k_eta, k_alpha, k_phi, k_gamma, k_enc = jax.random.split(key, 5)
     c = CANDIDATE_FEATURES
     kl_keys = jax.random.split(k_gamma, kl_critics)
+    extra = {}
+    if encoder_sizes:
+        extra["abstraction_encoder"] = init_mlp(k_enc, list(encoder_sizes))
+        obs_dim = 2 * encoder_sizes[-1]
     return {
+        **extra,
         "latent_model": _zero_candidate_rows(
             init_mlp(k_eta, [action_dim + c, *hidden, 2 * latent_dim], 0.5), c
         ),

@@ -34,6 +34,7 @@ class Problem:
     latent_min_log_std: float = core.LOG_STD_MIN
     replay_recent: int = 0
     replay_recent_fraction: float = 0.0
+    image_shape: tuple[int, int, int] | None = None
 
     def draw_replay(self, buffer: dict, key: jax.Array, shape: tuple[int, ...]):
         """A replay batch, part of it from the newest phase (``interaction.recent_fraction``)."""
@@ -78,9 +79,20 @@ def latent_of_actions(problem: Problem, nets, a, cand):
 
 
 def latent_of_states(problem: Problem, nets, s_n, obs_stats, cand):
-    """``p_alpha(z_n | s_n)``: mean and log std of the latent of observations ``s_n``."""
+    """``p_alpha(z_n | s_n)``: mean and log std of the latent of observations ``s_n``.
+
+    Images go through the abstraction's pointwise encoder first (``abstraction_encoder``).
+    """
     mean, std = obs_stats
-    return _latent(problem, nets["abstraction"], (s_n - mean) / std, cand)
+    x = (s_n - mean) / std
+    if "abstraction_encoder" in nets:
+        x = core.pixel_encoder_apply(
+            nets["abstraction_encoder"],
+            x,
+            problem.image_shape,
+            detach=jax.lax.stop_gradient,
+        )
+    return _latent(problem, nets["abstraction"], x, cand)
 
 
 def _kl_critic(problem: Problem, layers, a, cand) -> jax.Array:

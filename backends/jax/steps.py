@@ -14,12 +14,15 @@ from backends.jax import objective
 from backends.jax.networks import CANDIDATE_FEATURES
 from backends.jax.objective import Problem
 
-REWARD_NETS = ("latent_model", "abstraction", "posterior")
-
 
 def split_nets(nets: dict) -> tuple[dict, dict]:
-    """``(latent model, abstraction, posterior)`` and the KL-critic ensemble, separately."""
-    return {name: nets[name] for name in REWARD_NETS}, nets["kl_critic"]
+    """The Eq.-7 networks and the KL-critic ensemble, separately.
+
+    The Eq.-7 networks are the latent model, the abstraction (and its image encoder, if any)
+    and the posterior.
+    """
+    trainable = {name: layers for name, layers in nets.items() if name != "kl_critic"}
+    return trainable, nets["kl_critic"]
 
 
 def reward_function_step(

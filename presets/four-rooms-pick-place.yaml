@@ -1,0 +1,28 @@
+# The default four-rooms pick-and-place run: the four-rooms recipe (pathwise estimator, half of
+# each replay batch from the newest phase, a finite-resolution latent channel) with a
+# four-dimensional latent z_n for the four-dimensional abstract state (agent and object offsets).
+description: Four rooms pick-and-place, pathwise gradient of the reward, under 20 minutes on 2 CPU cores.
+env: four-rooms-pick-place
+estimator: pathwise
+budget:
+  updates: 2000
+  seconds: 1140
+interaction:
+  skills_per_phase: 256
+  replay_capacity: 4096
+  recent_fraction: 0.5
+policy:
+  hidden: [32]
+  lr: 1.0e-3
+  lr_final_fraction: 0.1
+  steps_per_update: 5
+  batch: 256
+reward:
+  latent_dim: 4
+  inner_steps: 40
+  batch: 128
+  latent_min_log_std: -4.0
+logging:
+  log_every: 50
+  quick_eval_every: 250
+  checkpoint_every: 250
