@@ -51,6 +51,8 @@ class Environment:
     rollout: Callable[[Any, dict[str, Any]], tuple[Any, Any]] = field(repr=False)
     truth_labels: tuple[str, ...] = ()
     image_shape: tuple[int, int, int] | None = None  # (rows, cols, channels) of an image s_n
+    truth_half_width: float | None = None  # every truth coordinate lies in [-w, w] (figures)
+    truth_parts: tuple[str, ...] = ()  # names of the truth's (x, y) pairs: ("agent", "object")
 
     @property
     def primitive_dim(self) -> int:

@@ -58,5 +58,7 @@ FOUR_ROOMS = Environment(
         "room": NoiseSpec(shape=(N_STEPS,), kind="integers", high=4),
     },
     rollout=rollout,
+    truth_half_width=WALL,
+    truth_parts=("agent",),
     truth_labels=("x offset", "y offset"),
 )

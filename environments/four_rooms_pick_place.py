@@ -73,5 +73,7 @@ FOUR_ROOMS_PICK_PLACE = Environment(
         "room": NoiseSpec(shape=(N_STEPS,), kind="integers", high=4),
     },
     rollout=rollout,
+    truth_half_width=WALL,
+    truth_parts=("agent", "object"),
     truth_labels=("agent x offset", "agent y offset", "object x offset", "object y offset"),
 )

@@ -64,6 +64,8 @@ QR_NAV = Environment(
     truth_s0=START,
     noise={"xi": NoiseSpec(shape=(N_STEPS, 2), kind="normal"), **qr_code.BACKGROUND_NOISE},
     rollout=rollout,
+    truth_half_width=ARENA,
+    truth_parts=("agent",),
     truth_labels=("agent x", "agent y"),
     image_shape=qr_code.IMAGE_SHAPE,
 )

@@ -75,6 +75,8 @@ QR_PICK_PLACE = Environment(
     truth_s0=(*AGENT_START, *OBJECT_START),
     noise={"xi": NoiseSpec(shape=(N_STEPS, 2), kind="normal"), **qr_code.BACKGROUND_NOISE},
     rollout=rollout,
+    truth_half_width=ARENA,
+    truth_parts=("agent", "object"),
     truth_labels=("agent x", "agent y", "object x", "object y"),
     image_shape=qr_code.IMAGE_SHAPE,
 )

@@ -1,10 +1,13 @@
-"""Figures of a skillset: the three entropy panels of the paper's figure 6 (four-rooms).
+"""Figures of a skillset: the entropy panels of the paper's figures 6 to 9, for any environment.
 
 The panels are drawn from fresh executions of the frozen skillset (see ``evaluation.md``):
-``H(S_n)``, the terminal offsets of 1,000 random skills; ``H(S_n | Z)``, repeated executions of 4
-random skills; ``H(Z)`` with ``H(Z | S_n)``, the skill cube, those skills, and skills decoded back
-through the training posterior from the abstraction and from the latent model. matplotlib is
-imported inside the functions and draws with its Agg canvas, without pyplot's global state.
+``H(S_n)``, the ground-truth terminal states of 1,000 random skills; ``H(S_n | Z)``, repeated
+executions of 4 random skills; ``H(Z)`` with ``H(Z | S_n)``, the skill cube, those skills, and
+skills decoded back through the training posterior from the abstraction and from the latent
+model. Each (x, y) part of the ground truth (the agent, and the object in pick-and-place) gets a
+row; the image tasks are drawn in their ground-truth positions, since an image is no position.
+matplotlib is imported inside the functions and draws with its Agg canvas, without pyplot's
+global state.
 """
 
 from __future__ import annotations
@@ -14,7 +17,6 @@ from typing import Any
 
 import numpy as np
 
-from environments import four_rooms
 from opeb_cli.evaluation import Samples, collect_samples, execute_skills
 from opeb_cli.skillset import Skillset
 
@@ -23,106 +25,161 @@ PICKED_SKILLS = 4
 REPEATS = 100
 DECODED_PER_SKILL = 30
 COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange")
-ARENA_HALF_WIDTH = {four_rooms.FOUR_ROOMS.name: four_rooms.WALL}
 
 
 def draw_entropies(skillset: Skillset, out_path: str | Path, seed: int = 0) -> Path:
-    """Draw the three entropy panels of ``skillset`` into the PNG ``out_path``; return the path."""
+    """Draw the entropy panels of ``skillset`` into the PNG ``out_path``; return the path."""
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     entropy_figure(skillset, seed).savefig(out_path, dpi=110)
     return out_path
 
 
+def coordinate_pairs(dim: int) -> list[tuple[int, int]]:
+    """The ``(x, y)`` index pairs a ``dim``-dimensional vector is drawn as: ``(0, 1), (2, 3)``."""
+    if dim < 2:
+        return [(0, 0)]
+    pairs = [(index, index + 1) for index in range(0, dim - 1, 2)]
+    if dim % 2:
+        pairs.append((dim - 2, dim - 1))
+    return pairs
+
+
 def entropy_figure(skillset: Skillset, seed: int = 0) -> Any:
-    """The matplotlib ``Figure`` of :func:`draw_entropies`, with its three axes."""
+    """The matplotlib ``Figure`` of :func:`draw_entropies`.
+
+    One row per part of the ground truth (the agent; the object in pick-and-place): where random
+    skills end, and where repeated runs of 4 skills end; the third column shows the skill cube's
+    coordinates, two per row, with the skills decoded back.
+    """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    half_width = _arena_half_width(skillset)
+    env = skillset.env
     rng = np.random.default_rng([seed, 2])
     spread = collect_samples(skillset, SPREAD_SKILLS, seed)
     picked = skillset.sample_skills(rng, PICKED_SKILLS)
     repeated = execute_skills(skillset, np.repeat(picked, REPEATS, axis=0), rng)
+    decoded = _decode(skillset, repeated, rng)
+    truth_pairs = coordinate_pairs(env.truth_dim)
+    skill_pairs = coordinate_pairs(env.skill_dim)
+    rows = max(len(truth_pairs), len(skill_pairs))
 
-    figure = Figure(figsize=(16, 6.2), layout="constrained")
+    figure = Figure(figsize=(16, 6.2 * rows), layout="constrained")
     FigureCanvasAgg(figure)
-    left, middle, right = figure.subplots(1, 3)
-    _draw_terminal_states(left, spread, half_width, skillset)
-    _draw_repeated_states(middle, repeated, half_width, skillset)
-    _draw_skills(right, skillset, picked, repeated, rng)
+    axes = np.asarray(figure.subplots(rows, 3)).reshape(rows, 3)
+    for row in range(rows):
+        if row < len(truth_pairs):
+            pair, part = truth_pairs[row], _part_name(env, row, len(truth_pairs))
+            _draw_terminal_states(axes[row, 0], spread, skillset, pair, part)
+            _draw_repeated_states(axes[row, 1], repeated, skillset, pair, part)
+        else:
+            axes[row, 0].set_axis_off()
+            axes[row, 1].set_axis_off()
+        if row < len(skill_pairs):
+            _draw_skills(axes[row, 2], skillset, picked, decoded, skill_pairs[row])
+        else:
+            axes[row, 2].set_axis_off()
     _skill_legend(figure)
     figure.suptitle(
-        f"{skillset.env.name}: entropies of the skillset (skill cube side l = {skillset.side:.3g})",
+        f"{env.name}: entropies of the skillset (skill cube side l = {skillset.side:.3g})",
         fontsize=14,
     )
     return figure
 
 
-def _arena_half_width(skillset: Skillset) -> float:
-    env = skillset.env
-    if env.name not in ARENA_HALF_WIDTH:
-        raise NotImplementedError(
-            f"entropy figures are drawn for {', '.join(ARENA_HALF_WIDTH)} only, not {env.name!r}"
-        )
-    return ARENA_HALF_WIDTH[env.name]
+def _part_name(env: Any, row: int, parts: int) -> str:
+    if parts == 1:
+        return ""
+    names = env.truth_parts
+    return f", {names[row]}" if row < len(names) else f", part {row + 1}"
 
 
-def _room_axes(ax: Any, half_width: float, skillset: Skillset, title: str) -> None:
+def _truth_axes(
+    ax: Any, points: np.ndarray, skillset: Skillset, pair: tuple[int, int], title: str
+) -> None:
     from matplotlib.patches import Rectangle
 
-    side = 2 * half_width
-    wall = Rectangle((-half_width, -half_width), side, side, fill=False, lw=2.5, color="0.25")
-    ax.add_patch(wall)
-    margin = 0.08 * side
+    half_width = skillset.env.truth_half_width
+    if half_width is None:  # no declared arena: frame the points
+        half_width = float(np.max(np.abs(points[np.isfinite(points)]), initial=1e-3)) * 1.05
+    else:
+        side = 2 * half_width
+        wall = Rectangle((-half_width, -half_width), side, side, fill=False, lw=2.5, color="0.25")
+        ax.add_patch(wall)
+    margin = 0.16 * half_width
     ax.set_xlim(-half_width - margin, half_width + margin)
     ax.set_ylim(-half_width - margin, half_width + margin)
     ax.set_aspect("equal")
-    x_label, y_label = skillset.env.truth_labels or ("x", "y")
-    ax.set_xlabel(f"{x_label} from the room centre")
-    ax.set_ylabel(f"{y_label} from the room centre")
+    labels = skillset.env.truth_labels
+    ax.set_xlabel(labels[pair[0]] if len(labels) > pair[0] else f"truth {pair[0]}")
+    ax.set_ylabel(labels[pair[1]] if len(labels) > pair[1] else f"truth {pair[1]}")
     ax.set_title(title)
 
 
-def _draw_terminal_states(ax: Any, spread: Samples, half_width: float, skillset: Skillset) -> None:
-    ax.scatter(spread.truth[:, 0], spread.truth[:, 1], s=6, color="tab:purple", alpha=0.6)
-    title = f"H(S_n): where {len(spread.z):,} random skills end"
-    _room_axes(ax, half_width, skillset, title)
+def _draw_terminal_states(
+    ax: Any, spread: Samples, skillset: Skillset, pair: tuple[int, int], part: str
+) -> None:
+    points = spread.truth[:, list(pair)]
+    ax.scatter(points[:, 0], points[:, 1], s=6, color="tab:purple", alpha=0.6)
+    title = f"H(S_n){part}: where {len(spread.z):,} random skills end"
+    _truth_axes(ax, points, skillset, pair, title)
 
 
 def _draw_repeated_states(
-    ax: Any, repeated: Samples, half_width: float, skillset: Skillset
+    ax: Any, repeated: Samples, skillset: Skillset, pair: tuple[int, int], part: str
 ) -> None:
-    for index, points in enumerate(np.split(repeated.truth, PICKED_SKILLS)):
-        ax.scatter(points[:, 0], points[:, 1], s=8, color=COLOURS[index], alpha=0.7)
-    title = f"H(S_n | Z): {PICKED_SKILLS} skills, each run {REPEATS} times"
-    _room_axes(ax, half_width, skillset, title)
+    points = repeated.truth[:, list(pair)]
+    for index, chunk in enumerate(np.split(points, PICKED_SKILLS)):
+        ax.scatter(chunk[:, 0], chunk[:, 1], s=8, color=COLOURS[index], alpha=0.7)
+    title = f"H(S_n | Z){part}: {PICKED_SKILLS} skills, each run {REPEATS} times"
+    _truth_axes(ax, points, skillset, pair, title)
+
+
+def _decode(
+    skillset: Skillset, repeated: Samples, rng: np.random.Generator
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per picked skill: skills decoded from its ``s_n`` (abstraction) and from its actions."""
+    states = np.split(repeated.s_n, PICKED_SKILLS)
+    actions = np.split(repeated.a, PICKED_SKILLS)
+    return [
+        (
+            skillset.decode_states(states[index][:DECODED_PER_SKILL], rng),
+            skillset.decode_actions(actions[index][:DECODED_PER_SKILL], rng),
+        )
+        for index in range(PICKED_SKILLS)
+    ]
 
 
 def _draw_skills(
-    ax: Any, skillset: Skillset, picked: np.ndarray, repeated: Samples, rng: np.random.Generator
+    ax: Any,
+    skillset: Skillset,
+    picked: np.ndarray,
+    decoded: list[tuple[np.ndarray, np.ndarray]],
+    pair: tuple[int, int],
 ) -> None:
     from matplotlib.patches import Rectangle
 
     side = skillset.side
     ax.add_patch(Rectangle((-side / 2, -side / 2), side, side, fill=False, lw=2.5, color="black"))
-    states = np.split(repeated.s_n, PICKED_SKILLS)
-    actions = np.split(repeated.a, PICKED_SKILLS)
-    decoded = []
+    cols = list(pair)
     for index, colour in enumerate(COLOURS[:PICKED_SKILLS]):
-        from_states = skillset.decode_states(states[index][:DECODED_PER_SKILL], rng)
-        from_actions = skillset.decode_actions(actions[index][:DECODED_PER_SKILL], rng)
+        from_states, from_actions = (points[:, cols] for points in decoded[index])
         ax.scatter(*from_states.T, s=40, marker="o", facecolors="none", edgecolors=colour)
         ax.scatter(*from_actions.T, s=40, marker="s", facecolors="none", edgecolors=colour)
-        ax.scatter(*picked[index], s=160, marker="s", color=colour, edgecolors="black", zorder=3)
-        decoded += [from_states, from_actions]
-    limit = _skill_limit(side, np.concatenate(decoded))
+        ax.scatter(
+            *picked[index, cols], s=160, marker="s", color=colour, edgecolors="black", zorder=3
+        )
+    everything = np.concatenate(
+        [points[:, cols] for pair_points in decoded for points in pair_points]
+    )
+    limit = _skill_limit(side, everything)
     ax.set_xlim(-limit, limit)
     ax.set_ylim(-limit, limit)
     ax.set_aspect("equal")
-    ax.set_xlabel("skill coordinate z_1")
-    ax.set_ylabel("skill coordinate z_2")
-    ax.set_title("H(Z) and H(Z | S_n): skills and the skills decoded back")
+    ax.set_xlabel(f"skill coordinate z_{pair[0] + 1}")
+    ax.set_ylabel(f"skill coordinate z_{pair[1] + 1}")
+    ax.set_title(f"H(Z) and H(Z | S_n): skills (z_{pair[0] + 1}, z_{pair[1] + 1}) decoded back")
 
 
 def _skill_limit(side: float, decoded: np.ndarray) -> float:
