@@ -3,11 +3,13 @@
 A backend trains from a validated :class:`~opeb_cli.config.Config`; it reports through
 :class:`TrainingHooks` (metrics, checkpoints, quick independent evaluations, stop requests) and
 never writes files itself. State crosses the boundary as flat named NumPy arrays, the layout of
-``run.ckpt`` (see :mod:`opeb_cli.skillset`), so a checkpoint is independent of the framework.
+``run.ckpt`` (see :mod:`opeb_cli.checkpoint`), so a checkpoint is independent of the framework.
+A backend that can continue a run takes ``resume``: a checkpoint's arrays and counters.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
@@ -32,10 +34,26 @@ class TrainingHooks(Protocol):
         """True when the user asked training to stop (Ctrl-C) or the time budget ran out."""
 
 
+@dataclass(frozen=True)
+class ResumeState:
+    """What a backend continues from: a checkpoint's named arrays (``state.*`` included) and its
+    counters (``updates``, ``skills_executed``, ``primitive_steps``, ``train_seconds``)."""
+
+    arrays: dict[str, np.ndarray]
+    counters: dict[str, Any] = field(default_factory=dict)
+
+
 class Backend(Protocol):
     """A learner implementation (``backends.jax.BACKEND``, later ``backends.torch.BACKEND``)."""
 
     name: str
 
-    def train(self, config: Config, hooks: TrainingHooks) -> dict[str, Any]:
-        """Train a skillset; return the final counters (updates, skills_executed, ...)."""
+    def train(
+        self, config: Config, hooks: TrainingHooks, resume: ResumeState | None = None
+    ) -> dict[str, Any]:
+        """Train a skillset, from scratch or from ``resume``; return the final counters.
+
+        Resuming restores every parameter, optimiser state, the replay buffer, the random state
+        and the counters, so the run continues exactly as if it had not stopped; a checkpoint
+        without the full state raises :class:`~opeb_cli.checkpoint.CheckpointError`.
+        """

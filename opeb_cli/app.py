@@ -30,6 +30,8 @@ from opeb_cli.resolve import ConfigError, describe_validation_error, resolve_con
 from opeb_cli.skillset import Skillset
 from opeb_cli.training import (
     RunDirError,
+    TrainingFailed,
+    TrainingInterrupted,
     default_run_dir,
     jsonable,
     latest_checkpoint,
@@ -56,9 +58,11 @@ class _Group(TyperGroup):
         except USER_ERRORS as error:
             typer.echo(f"error: {error}", err=True)
             raise typer.Exit(2) from None
-        except FloatingPointError as error:
+        except (FloatingPointError, TrainingFailed) as error:
             typer.echo(f"error: training stopped: {error}", err=True)
             raise typer.Exit(1) from None
+        except TrainingInterrupted:
+            raise typer.Exit(130) from None
 
 
 app = typer.Typer(
@@ -94,8 +98,44 @@ def train(
     out: Annotated[
         Path | None, typer.Option(help="Run folder; default: runs/<env>-<estimator>-<time>.")
     ] = None,
+    resume: Annotated[
+        Path | None,
+        typer.Option(
+            metavar="RUN_DIR_OR_CKPT",
+            help="Continue a run exactly from its run.ckpt (or a kept checkpoints/*.ckpt).",
+        ),
+    ] = None,
 ) -> None:
-    """Train a skillset; writes config.yaml, metrics.jsonl and run.ckpt into the run folder."""
+    """Train a skillset; writes config.yaml, metrics.jsonl and run.ckpt into the run folder.
+
+    Ctrl-C writes the checkpoint, prints where, and exits with code 130.
+
+    --resume continues a run exactly, in its own folder, with its own config and random state.
+
+    With --resume only budget.* and logging.* may change (--set budget.updates=N extends a run).
+
+    With --resume, --env, --backend, --seed or --set values that change anything else are refused.
+
+    With --resume, --preset, --config and --out are refused.
+
+    metrics.jsonl loses its records newer than the checkpoint; then training appends to it.
+    """
+    if resume is not None:
+        from opeb_cli.resume import plan_resume
+
+        plan = plan_resume(
+            resume,
+            sets or [],
+            env=env,
+            seed=seed,
+            backend=backend,
+            preset=preset,
+            config_file=config_file,
+            out=out,
+        )
+        learner = backends.get_backend(plan.config.backend)
+        run_training(plan.config, learner, plan.run_dir, Console(), resume=plan)
+        return
     config = resolve_config(env, preset, config_file, sets or [], seed, backend)
     learner = backends.get_backend(config.backend)
     run_training(config, learner, out if out is not None else default_run_dir(config), Console())

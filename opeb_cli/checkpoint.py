@@ -1,17 +1,57 @@
 """The ``run.ckpt`` file: one self-describing NumPy ``.npz`` archive, read without unpickling.
 
-Layout: every array under a flat dotted name (``policy.theta``, ``reward.posterior.0.weight``,
-``replay.a`` ...) plus one entry ``__meta__``, a uint8 array holding UTF-8 JSON with the format
-tag and version, the resolved config, the environment, the backend and the counters. Writing is
-atomic: a temporary file in the same folder, flushed and fsynced, then renamed over the target.
+Every array is stored under a flat dotted name, plus one entry ``__meta__``: a uint8 array holding
+UTF-8 JSON with ``format`` (``"opeb-checkpoint"``), ``version``, the resolved ``config``, ``env``,
+``backend``, ``algo``, ``estimator`` and the ``counters`` (``updates``, ``skills_executed``,
+``primitive_steps``, ``train_seconds``, ``devices``). Names, shapes for a config with
+``d = skill_dim``, ``D = action_dim``, ``O = obs_dim``, ``C`` replay capacity, ``K`` KL critics:
+
+The skillset and reward functions (read by :mod:`opeb_cli.skillset`, evaluation and figures):
+
+- ``policy.theta`` ``[n_theta]`` float32, the policy's flat parameters (``W`` row-major, then
+  ``b``, layer by layer); ``skill_side.log_side`` ``[]``, ``log l``;
+- ``reward.<net>.<i>.weight`` ``[in, out]`` / ``.bias`` ``[out]`` for ``latent_model`` (input:
+  ``D`` + 1 candidate feature), ``abstraction`` (``O`` + 1), ``posterior`` (latent + 1);
+  ``reward.kl_critic.<i>.weight`` ``[K, in, out]`` / ``.bias`` ``[K, out]`` (the ensemble, stacked);
+- ``reward.obs_mean`` / ``reward.obs_std`` ``[O]``: the standardisation of ``s_n``.
+
+The replay buffer (a FIFO ring): ``replay.s0`` ``[C, O]``, ``replay.a`` ``[C, D]``,
+``replay.s_n`` ``[C, O]`` float32; ``replay.size`` and ``replay.cursor`` (next slot) int32 ``[]``.
+
+The rest of the learner state, which ``opeb train --resume`` needs (``state.*``):
+
+- ``state.rng_key``: the backend's random state; for JAX the raw threefry key, uint32 ``[2]``
+  (another backend may not be able to use it and would reseed);
+- ``state.<opt>.adam.count`` int32 ``[]`` (Adam's step count), ``state.<opt>.adam.mu`` and
+  ``.nu`` (first and second moments, float32, each shaped like its parameter) and, where the step
+  size decays, ``state.<opt>.schedule.count`` int32 ``[]`` (steps taken on the schedule). The
+  optimisers ``<opt>`` and the parameters their moments mirror:
+
+  - ``policy_opt``: ``policy.theta`` (``mu`` and ``nu`` are ``[n_theta]``); with
+    ``policy.optimizer: sgd`` only ``schedule.count``;
+  - ``side_opt``: ``skill_side.log_side``;
+  - ``reward_opt.networks``: ``mu.<net>.<i>.weight`` ... for the latent model, abstraction and
+    posterior, named as ``reward.<net>.<i>.weight`` ...;
+  - ``reward_opt.kl_critic``: ``mu.<i>.weight`` ... for ``reward.kl_critic.<i>.weight`` ...;
+
+- ``state.kappa`` ``[n_theta + 1, 3]`` (per-parameter estimator only): each copy's inner critic
+  ``(k0, k1, k2)``, the skill side's last.
+
+The JAX backend derives these names from the key paths of its state pytree
+(:mod:`backends.jax.state`); another backend that writes and reads the same names and shapes can
+resume a run. Writing is atomic: a temporary file in the same folder, flushed and fsynced,
+renamed over the target, then the folder fsynced. Reading never unpickles (``allow_pickle=False``)
+and turns every problem into one :class:`CheckpointError` line.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import struct
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +61,20 @@ import numpy as np
 FORMAT = "opeb-checkpoint"
 VERSION = 1
 META_KEY = "__meta__"
+RNG_KEY = "state.rng_key"
+# What reading a damaged or hostile archive can raise: truncated or corrupt members, object
+# arrays refused by allow_pickle=False, encrypted members (RuntimeError), unknown compression.
+UNREADABLE = (
+    OSError,
+    ValueError,
+    KeyError,
+    EOFError,
+    RuntimeError,
+    NotImplementedError,
+    struct.error,
+    zipfile.BadZipFile,
+    zlib.error,
+)
 
 
 class CheckpointError(ValueError):
@@ -60,7 +114,22 @@ def save_checkpoint(path: str | Path, checkpoint: Checkpoint) -> Path:
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
         raise
+    fsync_folder(path.parent)
     return path
+
+
+def fsync_folder(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (a no-op where a folder cannot be opened: Windows)."""
+    try:
+        handle = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(handle)
+    except OSError:
+        pass
+    finally:
+        os.close(handle)
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
@@ -74,22 +143,38 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
             raise CheckpointError(f"{str(path)!r} is a folder without a run.ckpt")
         path = candidate
     if not zipfile.is_zipfile(path):
-        raise CheckpointError(f"{str(path)!r} is not an opeb checkpoint (not an .npz archive)")
+        raise CheckpointError(
+            f"{str(path)!r} is not an opeb checkpoint (not a complete .npz archive)"
+        )
     try:
         with np.load(path, allow_pickle=False) as archive:
             if META_KEY not in archive.files:
                 raise CheckpointError(f"{str(path)!r} is not an opeb checkpoint (no {META_KEY})")
-            meta = json.loads(archive[META_KEY].tobytes().decode("utf-8"))
-            arrays = {name: archive[name] for name in archive.files if name != META_KEY}
+            members = {name: archive[name] for name in archive.files}
     except CheckpointError:
         raise
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as error:
+    except UNREADABLE as error:
         raise CheckpointError(f"{str(path)!r} could not be read as a checkpoint: {error}") from None
+    for name, value in members.items():
+        # np.load hands back the raw bytes of a member that is not a .npy array.
+        if not isinstance(value, np.ndarray):
+            raise CheckpointError(f"{str(path)!r}: its member {name!r} is not a NumPy array")
+    try:
+        meta = json.loads(members.pop(META_KEY).tobytes().decode("utf-8"))
+    except ValueError as error:
+        raise CheckpointError(f"{str(path)!r} could not be read as a checkpoint: {error}") from None
+    arrays = members
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise CheckpointError(f"{str(path)!r} is not an opeb checkpoint (wrong format tag)")
-    if meta.get("version") != VERSION:
+    version = meta.get("version")
+    if version != VERSION:
+        newer = isinstance(version, int) and version > VERSION
+        hint = " (written by a newer opeb; upgrade to read it)" if newer else ""
         raise CheckpointError(
-            f"{str(path)!r} has checkpoint format version {meta.get('version')!r}; "
-            f"this opeb reads version {VERSION}"
+            f"{str(path)!r} has checkpoint format version {version!r}; "
+            f"this opeb reads version {VERSION}{hint}"
         )
+    for key, kind in (("config", dict), ("counters", dict), ("env", str)):
+        if key in meta and not isinstance(meta[key], kind):
+            raise CheckpointError(f"{str(path)!r}: its {key!r} is not a {kind.__name__}")
     return Checkpoint(meta=meta, arrays=arrays)

@@ -1,13 +1,17 @@
 """The host side of a training run: its folder, the hooks a backend reports through, progress.
 
 A run folder holds ``config.yaml`` (the resolved config), ``metrics.jsonl`` (one JSON object per
-record, non-finite numbers as ``null``) and ``run.ckpt``. On a terminal a progress bar shows the
-updates done and a few key metrics; otherwise each record prints one plain line. The first Ctrl-C
-asks the backend to stop after the current update and write its checkpoint; a second one aborts.
+record, non-finite numbers as ``null``), ``run.ckpt`` (the latest checkpoint) and the ones before
+it in ``checkpoints/`` (:mod:`opeb_cli.history`). On a terminal a progress bar shows the updates
+done and a few key metrics; otherwise each record prints one plain line. The first Ctrl-C asks
+the backend to stop after the current update and write its checkpoint, then exits with code 130;
+a second one aborts at once, keeping the last checkpoint. A run resumed from a checkpoint
+(:mod:`opeb_cli.resume`) continues in its own folder and appends to its ``metrics.jsonl``.
 """
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import os
@@ -25,8 +29,11 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from backends.protocol import Backend
+from opeb_cli import history
 from opeb_cli.checkpoint import Checkpoint, save_checkpoint
 from opeb_cli.config import Config
+from opeb_cli.resolve import ConfigError
+from opeb_cli.resume import ResumePlan, prepare_run_dir
 
 CHECKPOINT_NAME = "run.ckpt"
 KEY_METRICS = (
@@ -43,6 +50,14 @@ KEY_METRICS = (
 
 class RunDirError(ValueError):
     """A run folder that cannot be used (it already holds a run, or it is not a folder)."""
+
+
+class TrainingInterrupted(Exception):
+    """Ctrl-C ended training (exit code 130); what was saved has been printed."""
+
+
+class TrainingFailed(RuntimeError):
+    """Training cannot go on (a checkpoint could not be written); the message says what is kept."""
 
 
 def runs_root() -> Path:
@@ -98,20 +113,29 @@ class RunHooks:
         metrics: IO[str],
         console: Console,
         progress: Progress | None,
+        resumed: dict[str, Any] | None = None,
     ) -> None:
         self.config = config
+        self.run_dir = out_dir
         self.checkpoint_path = out_dir / CHECKPOINT_NAME
         self.console = console
         self.stop_reason: str | None = None
+        self.written_updates: int | None = None if resumed is None else int(resumed["updates"])
         self._metrics = metrics
         self._progress = progress
         self._task = (
-            progress.add_task("training", total=config.budget.updates, metrics="")
+            progress.add_task(
+                "training",
+                total=config.budget.updates,
+                completed=self.written_updates or 0,
+                metrics="",
+            )
             if progress is not None
             else None
         )
         self._latest: dict[str, float] = {}
         self._started = time.monotonic()
+        self._seconds_before = 0.0 if resumed is None else float(resumed.get("train_seconds", 0))
 
     def record(self, metrics: dict[str, Any]) -> None:
         row = jsonable(metrics)
@@ -134,7 +158,27 @@ class RunHooks:
             )
 
     def checkpoint(self, arrays: dict[str, np.ndarray], counters: dict[str, Any]) -> None:
-        save_checkpoint(self.checkpoint_path, Checkpoint(self._meta(counters), arrays))
+        """Write ``run.ckpt``; keep the one it replaces in ``checkpoints/``, pruned to the limit."""
+        updates = int(counters.get("updates", 0))
+        keep = self.config.logging.keep_checkpoints
+        previous = self.written_updates
+        try:
+            if keep > 1 and previous not in (None, updates) and self.checkpoint_path.exists():
+                history.archive(self.checkpoint_path, previous, self.run_dir)
+            save_checkpoint(self.checkpoint_path, Checkpoint(self._meta(counters), arrays))
+            history.prune(self.run_dir, keep - 1)
+        except OSError as error:
+            raise TrainingFailed(
+                f"update {updates}: the checkpoint could not be written "
+                f"({error.strerror or error}); {self.last_good()}"
+            ) from None
+        self.written_updates = updates
+
+    def last_good(self) -> str:
+        """Where the last checkpoint is, in words, for messages that end a run."""
+        if self.written_updates is None or not self.checkpoint_path.exists():
+            return "no checkpoint was written"
+        return f"the last good checkpoint is {self.checkpoint_path} (update {self.written_updates})"
 
     def quick_eval(self, arrays: dict[str, np.ndarray]) -> dict[str, float]:
         from opeb_cli import evaluation
@@ -149,7 +193,7 @@ class RunHooks:
     def should_stop(self) -> bool:
         seconds = self.config.budget.seconds
         if self.stop_reason is None and seconds is not None:
-            if time.monotonic() - self._started >= seconds:
+            if self._seconds_before + time.monotonic() - self._started >= seconds:
                 self.stop_reason = f"the time budget of {seconds:g} s ran out"
         return self.stop_reason is not None
 
@@ -175,22 +219,38 @@ class RunHooks:
         }
 
 
-def run_training(config: Config, backend: Backend, out_dir: Path, console: Console) -> Path:
-    """Train ``config`` with ``backend`` into ``out_dir``; return the checkpoint's path."""
-    check_run_dir(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.yaml").write_text(
-        yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False), "utf-8"
-    )
+def run_training(
+    config: Config,
+    backend: Backend,
+    out_dir: Path,
+    console: Console,
+    resume: ResumePlan | None = None,
+) -> Path:
+    """Train ``config`` with ``backend`` into ``out_dir`` (or continue ``resume`` in its folder).
+
+    Returns the checkpoint's path. Ctrl-C raises :class:`TrainingInterrupted` after saying where
+    the checkpoint is; a non-finite value raises ``FloatingPointError`` and a checkpoint that
+    cannot be written :class:`TrainingFailed`, both naming the last good checkpoint.
+    """
     budget = f"{config.budget.updates} updates"
     if config.budget.seconds is not None:
         budget += f" or {config.budget.seconds:g} s"
-    console.print(
-        f"training {config.env} with {config.backend} ({config.estimator}, {budget})"
-        f" into {out_dir}",
-        markup=False,
-        highlight=False,
-    )
+    what = f"{config.env} with {config.backend} ({config.estimator}, {budget})"
+    if resume is None:
+        check_run_dir(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "config.yaml").write_text(
+            yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False), "utf-8"
+        )
+        console.print(f"training {what} into {out_dir}", markup=False, highlight=False)
+    else:
+        if "resume" not in inspect.signature(backend.train).parameters:
+            raise ConfigError(f"the {backend.name} backend cannot resume a run yet")
+        out_dir = resume.run_dir
+        notes = prepare_run_dir(resume)
+        _say(console, f"resuming {out_dir} at update {resume.updates}: training {what}")
+        for note in notes:
+            _say(console, f"  {note}")
     progress = (
         Progress(
             TextColumn("{task.description}"),
@@ -203,20 +263,31 @@ def run_training(config: Config, backend: Backend, out_dir: Path, console: Conso
         if console.is_terminal
         else None
     )
+    again = f"continue with: opeb train --resume {out_dir}"
     in_main_thread = threading.current_thread() is threading.main_thread()
     with (out_dir / "metrics.jsonl").open("a", encoding="utf-8") as metrics:
-        hooks = RunHooks(config, out_dir, metrics, console, progress)
+        hooks = RunHooks(
+            config, out_dir, metrics, console, progress, None if resume is None else resume.counters
+        )
         previous = signal.signal(signal.SIGINT, hooks.interrupt) if in_main_thread else None
         try:
             with progress if progress is not None else nullcontext():
-                counters = backend.train(config, hooks)
+                if resume is None:
+                    counters = backend.train(config, hooks)
+                else:
+                    counters = backend.train(config, hooks, resume=resume.state)
+        except KeyboardInterrupt:
+            _say(console, f"aborted by a second Ctrl-C: {hooks.last_good()}; {again}")
+            raise TrainingInterrupted from None
+        except FloatingPointError as error:
+            raise error.__class__(f"{error}; {hooks.last_good()}") from None
         finally:
             if in_main_thread:
                 signal.signal(signal.SIGINT, previous or signal.SIG_DFL)
     if not hooks.checkpoint_path.exists():
         raise RuntimeError(f"backend {backend.name!r} finished without writing a checkpoint")
     if hooks.stop_reason is not None:
-        console.print(f"stopped early: {hooks.stop_reason}", markup=False, highlight=False)
+        _say(console, f"stopped early: {hooks.stop_reason}")
     console.print(
         "updates {updates}, skills executed {skills}, primitive steps {steps}".format(
             updates=counters.get("updates", "?"),
@@ -225,7 +296,12 @@ def run_training(config: Config, backend: Backend, out_dir: Path, console: Conso
         ),
         highlight=False,
     )
-    console.print(
-        f"checkpoint: {hooks.checkpoint_path}", markup=False, highlight=False, soft_wrap=True
-    )
+    _say(console, f"checkpoint: {hooks.checkpoint_path}")
+    if hooks.stop_reason == "Ctrl-C":
+        _say(console, f"interrupted by Ctrl-C; {again}")
+        raise TrainingInterrupted
     return hooks.checkpoint_path
+
+
+def _say(console: Console, text: str) -> None:
+    console.print(text, markup=False, highlight=False, soft_wrap=True)

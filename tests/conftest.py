@@ -2,10 +2,18 @@
 
 The fake backend stands in for a real learner: it follows the hooks protocol (records metrics,
 writes checkpoints, honours ``should_stop``) with arrays in the checkpoint layout, in milliseconds.
+
+Real trainings share one persistent JAX compilation cache for the session (inherited by the
+training subprocesses some tests start), small computations included, so each distinct jitted
+function compiles once; it is set in ``pytest_configure``, before any test module imports JAX.
 """
 
 from __future__ import annotations
 
+import atexit
+import os
+import shutil
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -20,6 +28,14 @@ from environments import get_environment
 from opeb_cli.checkpoint import Checkpoint, save_checkpoint
 from opeb_cli.config import Config, policy_sizes
 from opeb_cli.skillset import mlp_to_arrays
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        folder = tempfile.mkdtemp(prefix="opeb-test-jax-cache-")
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
+        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+        atexit.register(shutil.rmtree, folder, True)
 
 
 @pytest.fixture
@@ -90,10 +106,13 @@ class FakeBackend:
         self.arrays: dict[str, np.ndarray] = {}
         self.step: Callable[[Any, int], None] = lambda hooks, update: None
 
-    def train(self, config: Config, hooks: Any) -> dict[str, Any]:
+    def train(self, config: Config, hooks: Any, resume: Any = None) -> dict[str, Any]:
         self.seen.append(config)
         counters = {"updates": 0, "skills_executed": 0, "primitive_steps": 0, "train_seconds": 0.0}
         self.arrays = arrays = skillset_arrays(config)
+        if resume is not None:
+            counters.update(resume.counters)
+            self.arrays = arrays = dict(resume.arrays)
         while counters["updates"] < config.budget.updates:
             counters["updates"] += 1
             counters["skills_executed"] += config.interaction.skills_per_phase
@@ -117,3 +136,33 @@ def fake_backend(monkeypatch: pytest.MonkeyPatch) -> FakeBackend:
     real = backends.get_backend
     monkeypatch.setattr(backends, "get_backend", lambda name: fake if name == "jax" else real(name))
     return fake
+
+
+# A tiny real run of the smoke preset: 24 updates, a record every 2, a checkpoint every 8. The
+# resume, determinism and interruption tests all use this config, so its jitted update compiles
+# once per session (logging.* is not part of the compiled computation).
+TINY_RUN = [
+    "train",
+    "--preset",
+    "smoke",
+    "--backend",
+    "jax",
+    "--set",
+    "budget.updates=24",
+    "--set",
+    "logging.log_every=2",
+    "--set",
+    "logging.checkpoint_every=8",
+]
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The run folder of one uninterrupted real :data:`TINY_RUN` (trained once per session)."""
+    pytest.importorskip("jax")
+    from opeb_cli.app import app
+
+    run = tmp_path_factory.mktemp("tiny") / "run"
+    result = CliRunner().invoke(app, [*TINY_RUN, "--out", str(run)])
+    assert result.exit_code == 0, result.output
+    return run

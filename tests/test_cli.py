@@ -134,8 +134,9 @@ def test_first_ctrl_c_stops_training_and_still_checkpoints(runner, workdir, fake
 
     fake_backend.step = interrupt_at_update_3
     result = runner.invoke(app, [*SMOKE, "--out", "run"])
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 130, result.output
     assert "Ctrl-C: stopping after this update" in result.stdout
+    assert f"continue with: opeb train --resume {Path('run')}" in result.stdout
     assert load_checkpoint(workdir / "run" / "run.ckpt").counters["updates"] == 3
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 

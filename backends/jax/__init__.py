@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from backends.jax.learner import train as _train
+from backends.protocol import ResumeState
 from opeb_cli.config import Config
 
 
@@ -13,8 +14,10 @@ class JaxBackend:
 
     name = "jax"
 
-    def train(self, config: Config, hooks: Any) -> dict[str, Any]:
-        return _train(config, hooks)
+    def train(
+        self, config: Config, hooks: Any, resume: ResumeState | None = None
+    ) -> dict[str, Any]:
+        return _train(config, hooks, resume)
 
 
 BACKEND = JaxBackend()

@@ -4,8 +4,10 @@ Phase 1 samples ``skills_per_phase`` skills, takes the policy's greedy actions, 
 them in the environment (its pure function, jitted on the device) and stores ``(s0, a, s_n)``.
 Before the update it also measures the KL on those fresh on-policy transitions and the KL
 critic's prediction for the same actions, the honest check of the critic. Phase 2 is the
-estimator's jitted update. Metrics, quick independent evaluations and checkpoints go through the
-hooks the CLI hands in.
+estimator's jitted update, accepted only when every loss and every parameter and optimiser
+state it returns is finite. Metrics, quick independent evaluations and checkpoints go through the
+hooks the CLI hands in; a run resumes from a checkpoint's full state (:mod:`backends.jax.state`)
+and continues exactly as the uninterrupted run would.
 """
 
 from __future__ import annotations
@@ -19,11 +21,12 @@ import numpy as np
 
 from backends.core import count_parameters
 from backends.jax import networks, objective, pathwise, replay
+from backends.jax import state as state_io
 from backends.jax.networks import CANDIDATE_FEATURES
-from backends.protocol import TrainingHooks
+from backends.protocol import ResumeState, TrainingHooks
 from environments import Environment, NonFiniteActionError, get_environment
+from opeb_cli.checkpoint import RNG_KEY, CheckpointError
 from opeb_cli.config import Config, policy_sizes
-from opeb_cli.skillset import mlp_to_arrays
 
 
 class NonFiniteTrainingError(FloatingPointError):
@@ -67,21 +70,6 @@ def _noise(env: Environment, key: jax.Array, batch: int) -> dict[str, jax.Array]
     return out
 
 
-def state_to_arrays(state: dict) -> dict[str, np.ndarray]:
-    """The learner state as the checkpoint's flat named arrays."""
-    arrays = {
-        "policy.theta": np.asarray(state["theta"]),
-        "skill_side.log_side": np.asarray(state["log_side"]),
-        "reward.obs_mean": np.asarray(state["obs_stats"][0]),
-        "reward.obs_std": np.asarray(state["obs_stats"][1]),
-    }
-    for name, layers in state["nets"].items():
-        arrays.update(mlp_to_arrays(layers, f"reward.{name}"))
-    for name in ("s0", "a", "s_n", "size", "cursor"):
-        arrays[f"replay.{name}"] = np.asarray(state["replay"][name])
-    return arrays
-
-
 class Learner:
     """One OPEB training run with the JAX backend."""
 
@@ -104,6 +92,7 @@ class Learner:
             "devices": describe_devices(),
         }
         self.state = self._initial_state(init_opt)
+        self._finite_names, self._all_finite = state_io.make_finite_check(self.state)
         self._act = jax.jit(self._act_fn)
         self._execute = jax.jit(self.env.execute)
         self._store_and_measure = jax.jit(self._store_and_measure_fn)
@@ -111,6 +100,27 @@ class Learner:
     @property
     def n_theta(self) -> int:
         return count_parameters(self.problem.policy_sizes)
+
+    def restore(self, arrays: dict[str, np.ndarray], counters: dict[str, Any]) -> None:
+        """Continue from a checkpoint's arrays and counters (raises ``CheckpointError``)."""
+        self.state = state_io.arrays_to_state(self.state, arrays)
+        key = arrays.get(RNG_KEY)
+        if key is None or key.shape != self.key.shape or key.dtype != self.key.dtype:
+            raise CheckpointError(
+                f"the checkpoint lacks a JAX random key {RNG_KEY!r} (uint32[2]): it can be "
+                "evaluated but not resumed"
+            )
+        self.key = jnp.asarray(key)
+        for name, kind in (
+            ("updates", int),
+            ("skills_executed", int),
+            ("primitive_steps", int),
+            ("train_seconds", float),
+        ):
+            value = counters.get(name)
+            if not isinstance(value, int | float) or isinstance(value, bool):
+                raise CheckpointError(f"the checkpoint's counters lack {name!r}")
+            self.counters[name] = kind(value)
 
     def _next_key(self) -> jax.Array:
         self.key, key = jax.random.split(self.key)
@@ -168,13 +178,14 @@ class Learner:
             self.env.validate_actions(a_host)
         except NonFiniteActionError as error:
             raise NonFiniteTrainingError(
-                f"update {self.counters['updates']}: the policy's actions are not finite ({error})"
+                f"update {self.counters['updates'] + 1}: the policy's actions are not finite "
+                f"({error})"
             ) from None
         noise = _noise(self.env, self._next_key(), a.shape[0])
         s_n, _ = self._execute(a, noise)
         if not bool(jnp.all(jnp.isfinite(s_n))):
             raise NonFiniteTrainingError(
-                f"update {self.counters['updates']}: {self.env.name} returned non-finite s_n"
+                f"update {self.counters['updates'] + 1}: {self.env.name} returned non-finite s_n"
             )
         if self.counters["skills_executed"] == 0:
             mean = jnp.mean(s_n, axis=0)
@@ -189,13 +200,17 @@ class Learner:
         """One interaction phase and one update; returns that update's metrics."""
         started = time.perf_counter()
         measured = self.interact()
-        self.state, metrics = self.update(self.state, self._next_key())
+        state, metrics = self.update(self.state, self._next_key())
         metrics = {name: float(value) for name, value in metrics.items()}
-        for name, value in metrics.items():
+        update = self.counters["updates"] + 1
+        for name, value in {**measured, **metrics}.items():
             if not np.isfinite(value):
-                raise NonFiniteTrainingError(
-                    f"update {self.counters['updates'] + 1}: {name} became {value}"
-                )
+                raise NonFiniteTrainingError(f"update {update}: {name} became {value}")
+        finite = np.asarray(self._all_finite(state))
+        if not finite.all():
+            name = self._finite_names[int(np.argmin(finite))]
+            raise NonFiniteTrainingError(f"update {update}: {name} became NaN or infinite")
+        self.state = state
         self.counters["updates"] += 1
         elapsed = time.perf_counter() - started
         return {
@@ -206,17 +221,24 @@ class Learner:
         }
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return state_to_arrays(self.state)
+        """The full state in the checkpoint layout: parameters, replay, optimisers, random key."""
+        return {**state_io.state_to_arrays(self.state), RNG_KEY: np.asarray(self.key)}
 
 
-def train(config: Config, hooks: TrainingHooks) -> dict[str, Any]:
-    """Train until the update budget is spent or the hooks ask to stop."""
+def train(
+    config: Config, hooks: TrainingHooks, resume: ResumeState | None = None
+) -> dict[str, Any]:
+    """Train until the update budget is spent or the hooks ask to stop; from ``resume`` if given."""
     learner = Learner(config)
+    if resume is not None:
+        learner.restore(resume.arrays, resume.counters)
     log = config.logging
     started = time.perf_counter()
+    seconds_before = learner.counters["train_seconds"]
+    checkpointed = learner.counters["updates"] if resume is not None else None
     while learner.counters["updates"] < config.budget.updates:
         metrics = learner.step()
-        learner.counters["train_seconds"] = time.perf_counter() - started
+        learner.counters["train_seconds"] = seconds_before + time.perf_counter() - started
         done = learner.counters["updates"]
         record: dict[str, Any] = {}
         if done % log.quick_eval_every == 0:
@@ -233,7 +255,9 @@ def train(config: Config, hooks: TrainingHooks) -> dict[str, Any]:
             )
         if done % log.checkpoint_every == 0:
             hooks.checkpoint(learner.arrays(), dict(learner.counters))
+            checkpointed = done
         if hooks.should_stop():
             break
-    hooks.checkpoint(learner.arrays(), dict(learner.counters))
+    if checkpointed != learner.counters["updates"]:
+        hooks.checkpoint(learner.arrays(), dict(learner.counters))
     return dict(learner.counters)
