@@ -22,6 +22,11 @@ class ConfigError(ValueError):
     """A training configuration that cannot be built from the user's input."""
 
 
+# What yaml.safe_load raises on bad text: syntax errors, impossible timestamps such as
+# 2001-13-45 (ValueError from the date constructor), nesting deeper than Python's stack.
+YAML_ERRORS = (yaml.YAMLError, ValueError, RecursionError)
+
+
 def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
     """``base`` updated by ``override``, recursing where both sides hold a mapping."""
     merged = dict(base)
@@ -43,7 +48,7 @@ def parse_sets(sets: list[str]) -> dict[str, Any]:
             raise ConfigError(f"--set {item!r}: expected key.path=value, e.g. reward.batch=64")
         try:
             value = yaml.safe_load(text)
-        except yaml.YAMLError:
+        except YAML_ERRORS:
             raise ConfigError(f"--set {item!r}: the value is not valid YAML") from None
         for part in reversed(parts):
             value = {part: value}
@@ -61,10 +66,12 @@ def read_config_file(path: Path) -> dict[str, Any]:
         raise ConfigError(f"config file {str(path)!r} cannot be read: {error}") from None
     try:
         data = yaml.safe_load(text)
-    except yaml.YAMLError as error:
+    except YAML_ERRORS as error:
         mark = getattr(error, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
-        problem = getattr(error, "problem", None) or "invalid syntax"
+        problem = getattr(error, "problem", None) or (
+            str(error) if isinstance(error, ValueError) else "invalid syntax"
+        )
         message = f"config file {str(path)!r} is not valid YAML{where}: {problem}"
         raise ConfigError(message) from None
     return _mapping(data, f"config file {str(path)!r}")
@@ -91,8 +98,11 @@ def resolve_config(
         preset_layer = _mapping(presets.load(preset), f"preset {preset!r}") if preset else {}
     except presets.UnknownPresetError as error:
         raise ConfigError(str(error)) from None
-    flags = {key: value for key, value in (("env", env), ("seed", seed), ("backend", backend))
-             if value is not None}
+    flags = {
+        key: value
+        for key, value in (("env", env), ("seed", seed), ("backend", backend))
+        if value is not None
+    }
     merged: dict[str, Any] = {}
     for layer in (preset_layer, file_layer, set_layer, flags):
         merged = deep_merge(merged, layer)
