@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+import environments
 import presets
 from opeb_cli.config import Config
 from opeb_cli.resolve import ConfigError, deep_merge, parse_sets, resolve_config
@@ -21,6 +22,14 @@ def test_every_shipped_preset_resolves_and_has_a_description() -> None:
     assert {"smoke", "four-rooms", "four-rooms-per-parameter"} <= set(presets.names())
     for name in presets.names():
         assert resolve(preset=name).description
+
+
+def test_every_environment_has_a_default_and_a_per_parameter_preset() -> None:
+    for env in environments.names():
+        default, per_parameter = resolve(preset=env), resolve(preset=f"{env}-per-parameter")
+        assert default.env == per_parameter.env == env
+        assert (default.estimator, per_parameter.estimator) == ("pathwise", "per-parameter")
+        assert resolve(env=env).model_dump() == default.model_dump()
 
 
 def test_unknown_preset_names_the_valid_ones() -> None:

@@ -1,0 +1,37 @@
+# qr-pick-place, the paper's estimator (appendix D): one copy of the latent model, abstraction, posterior, KL
+# critic and inner critic per policy parameter (655 of them, plus one for the skill side), all
+# vmapped. Copies are warm-started from the shared reward functions at every update and
+# fine-tuned with a small Adam step (larger steps drown the finite differences in noise: see the
+# README's notes on the per-parameter estimator).
+description: RGB QR code pick-and-place, the paper's per-parameter estimator (655 copies), 19 minutes on 2 CPU cores.
+env: qr-pick-place
+estimator: per-parameter
+budget:
+  updates: 800
+  seconds: 1140
+interaction:
+  skills_per_phase: 256
+  replay_capacity: 4096
+  recent_fraction: 0.5
+policy:
+  hidden: [32]
+  lr: 3.0e-3
+  lr_final_fraction: 0.3
+skill_side:
+  lr: 3.0e-3
+reward:
+  latent_dim: 4
+  inner_steps: 40
+  kl_critics: 1
+per_parameter:
+  noise: 0.05
+  candidates: 1
+  inner_steps: 5
+  batch: 64
+  copy_lr: 1.0e-5
+  copy_optimizer: adam
+  critic_lr: 0.05
+logging:
+  log_every: 10
+  quick_eval_every: 200
+  checkpoint_every: 25
