@@ -172,7 +172,9 @@ def policy_sizes_of(config: Config, env: Any) -> list[int]:
     return policy_sizes(config, len(policy_start_input(env)), env.skill_dim, env.action_dim)
 
 
-ENCODER_CHANNELS = (16, 16)
+# Measured: (8, 4) costs a third of (16, 16) per gradient on a 128-image batch, and the
+# abstraction needs no more than a few positions (agent, object).
+ENCODER_CHANNELS = (8, 4)
 
 
 def policy_start_input(env: Any) -> tuple[float, ...]:
@@ -188,7 +190,7 @@ def policy_start_input(env: Any) -> tuple[float, ...]:
 def abstraction_encoder_sizes(env: Any) -> list[int]:
     """Widths of the abstraction's pointwise image encoder, ``[]`` for a low-dimensional ``s_n``.
 
-    Its output, the soft-argmax coordinates of the last layer's channels (``2 x 16`` values),
+    Its output, the soft-argmax coordinates of the last layer's channels (``2 x 4`` values),
     is the abstraction MLP's input (see :func:`backends.core.pixel_encoder_apply`).
     """
     if env.image_shape is None:

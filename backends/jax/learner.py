@@ -26,7 +26,12 @@ from backends.jax.networks import CANDIDATE_FEATURES
 from backends.protocol import ResumeState, TrainingHooks
 from environments import Environment, NonFiniteActionError, get_environment
 from opeb_cli.checkpoint import RNG_KEY, CheckpointError
-from opeb_cli.config import Config, policy_sizes
+from opeb_cli.config import (
+    Config,
+    abstraction_encoder_sizes,
+    policy_sizes_of,
+    policy_start_input,
+)
 
 
 class NonFiniteTrainingError(FloatingPointError):
@@ -41,11 +46,11 @@ def describe_devices() -> str:
 
 def make_problem(config: Config, env: Environment) -> objective.Problem:
     return objective.Problem(
-        policy_sizes=tuple(policy_sizes(config, env.obs_dim, env.skill_dim, env.action_dim)),
+        policy_sizes=tuple(policy_sizes_of(config, env)),
         policy_activation=config.policy.activation,
         reward_activation=config.reward.activation,
         skill_dim=env.skill_dim,
-        s0=tuple(env.s0),
+        s0=policy_start_input(env),
         action_low=tuple(float(x) for x in env.action_low),
         action_high=tuple(float(x) for x in env.action_high),
         kl_pessimism=config.reward.kl_pessimism,
@@ -53,6 +58,7 @@ def make_problem(config: Config, env: Environment) -> objective.Problem:
         latent_min_log_std=config.reward.latent_min_log_std,
         replay_recent=config.interaction.skills_per_phase,
         replay_recent_fraction=config.interaction.recent_fraction,
+        image_shape=env.image_shape,
     )
 
 
@@ -141,6 +147,7 @@ class Learner:
             config.reward.latent_dim,
             config.reward.hidden,
             config.reward.kl_critics,
+            abstraction_encoder_sizes(env),
         )
         log_side = jnp.asarray(np.log(config.skill_side.initial), jnp.float32)
         capacity = config.interaction.replay_capacity
