@@ -14,7 +14,7 @@ BACKENDS = ("jax", "torch")
 
 
 class BackendUnavailableError(RuntimeError):
-    """The named backend is unknown, not built yet, or its framework is not installed."""
+    """The named backend is unknown, or its framework is not installed."""
 
 
 def get_backend(name: str) -> Backend:
@@ -23,8 +23,6 @@ def get_backend(name: str) -> Backend:
         raise BackendUnavailableError(
             f"unknown backend {name!r}; choose one of: {', '.join(BACKENDS)}"
         )
-    if name == "torch":
-        raise BackendUnavailableError("the torch backend is not built yet; use --backend jax")
     try:
         module = importlib.import_module(f"backends.{name}")
     except ModuleNotFoundError as error:

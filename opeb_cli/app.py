@@ -148,12 +148,17 @@ def evaluate(
     seed: Annotated[int, typer.Option(help="Evaluation seed (independent of training).")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
     dump: Annotated[Path | None, typer.Option(help="Also write the samples to this .npz.")] = None,
+    backend: Annotated[
+        str | None,
+        typer.Option(help="jax or torch: fits the posterior; default: the one that trained."),
+    ] = None,
 ) -> None:
     """Measure I^V(Z; S_n) in nats with a fresh posterior (docs/evaluation.md); writes eval.json."""
     from opeb_cli import evaluation
 
     ckpt, skillset, path = _open_skillset(checkpoint)
-    result = evaluation.evaluate_skillset(skillset, samples, seed)
+    backend = backend or ckpt.meta.get("backend") or "jax"
+    result = evaluation.evaluate_skillset(skillset, samples, seed, backend=backend)
     counters = ckpt.counters
     report = jsonable({
         "nats": result.nats,
@@ -165,6 +170,7 @@ def evaluate(
         "primitive_steps": counters.get("primitive_steps"),
         "train_seconds": counters.get("train_seconds"),
         "backend": ckpt.meta.get("backend"),
+        "eval_backend": backend,
         "devices": counters.get("devices"),
         "env": skillset.env.name,
         "seed": seed,
@@ -191,6 +197,7 @@ def evaluate(
         ("primitive steps in training", _number(report["primitive_steps"])),
         ("training wall time", _seconds(report["train_seconds"])),
         ("backend, devices", f"{report['backend']}, {report['devices'] or 'unknown'}"),
+        ("posterior fitted with", backend),
         ("environment", report["env"]),
         ("evaluation seed, samples", f"{seed}, {result.samples:,}"),
     ]
@@ -211,14 +218,21 @@ def viz_entropies(
         Path | None, typer.Option(help="PNG to write; default: entropies.png by the checkpoint.")
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the sampled skills.")] = 0,
+    backend: Annotated[
+        str | None,
+        typer.Option(help="jax or torch: runs the policy; default: the one that trained."),
+    ] = None,
 ) -> None:
     """Draw H(S_n), H(S_n | Z) and H(Z) with H(Z | S_n), as the paper's figures 6 to 9."""
     console = Console()
     if checkpoint is None:
         checkpoint = latest_checkpoint(runs_root())
         console.print(f"using the latest run: {checkpoint}", markup=False, highlight=False)
-    _, skillset, path = _open_skillset(checkpoint)
+    ckpt, skillset, path = _open_skillset(checkpoint)
+    from backends.arrays import on_backend
     from opeb_cli import plots
+
+    skillset = on_backend(skillset, backend or ckpt.meta.get("backend") or "jax")
 
     written = plots.draw_entropies(skillset, out or path.parent / "entropies.png", seed)
     console.print(f"wrote {written}", markup=False, highlight=False, soft_wrap=True)

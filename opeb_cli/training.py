@@ -186,7 +186,10 @@ class RunHooks:
 
         skillset = Skillset.from_checkpoint(Checkpoint(self._meta({}), arrays))
         result = evaluation.quick_evaluate(
-            skillset, self.config.logging.quick_eval_samples, self.config.seed
+            skillset,
+            self.config.logging.quick_eval_samples,
+            self.config.seed,
+            backend=self.config.backend,
         )
         return {"quick_nats": result.nats, "quick_stderr": result.stderr}
 

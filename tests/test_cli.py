@@ -146,8 +146,8 @@ def test_quick_eval_hook_scores_the_skillset_in_the_arrays(
 ) -> None:
     calls = []
 
-    def quick(skillset, samples: int, seed: int) -> evaluation.EvalResult:
-        calls.append((skillset.env.name, skillset.theta.shape, samples, seed))
+    def quick(skillset, samples: int, seed: int, backend: str) -> evaluation.EvalResult:
+        calls.append((skillset.env.name, skillset.theta.shape, samples, seed, backend))
         return fake_result(samples)
 
     monkeypatch.setattr(evaluation, "quick_evaluate", quick)
@@ -155,7 +155,7 @@ def test_quick_eval_hook_scores_the_skillset_in_the_arrays(
     fake_backend.step = lambda hooks, update: answers.append(hooks.quick_eval(fake_backend.arrays))
     result = runner.invoke(app, [*SMOKE, "--set", "budget.updates=1", "--out", "run"])
     assert result.exit_code == 0, result.output
-    assert calls == [("four-rooms", (250,), Config().logging.quick_eval_samples, 0)]
+    assert calls == [("four-rooms", (250,), Config().logging.quick_eval_samples, 0, "jax")]
     assert answers == [{"quick_nats": 2.5, "quick_stderr": 0.1}]
 
 
@@ -165,7 +165,6 @@ def test_quick_eval_hook_scores_the_skillset_in_the_arrays(
         (["--env", "nowhere"], ["unknown environment 'nowhere'", "four-rooms"]),
         (["--preset", "nope"], ["unknown preset 'nope'", "smoke"]),
         (["--backend", "tf"], ["'backend'", "'jax' or 'torch'"]),
-        (["--backend", "torch"], ["torch backend is not built yet"]),
         (["--set", "reward.nope=1"], ["unknown config key 'reward.nope'", "batch"]),
         (["--set", "reward.batch=many"], ["'reward.batch'", "valid integer"]),
         (["--set", "reward.batch=0"], ["'reward.batch'", "greater than or equal to 1"]),
@@ -212,7 +211,7 @@ def test_train_refuses_a_run_folder_that_holds_a_run(runner, workdir, fake_backe
 def test_eval_prints_the_table_and_writes_eval_json(
     runner, make_checkpoint, monkeypatch
 ) -> None:
-    monkeypatch.setattr(evaluation, "evaluate_skillset", lambda s, n, seed: fake_result(n))
+    monkeypatch.setattr(evaluation, "evaluate_skillset", lambda s, n, seed, backend: fake_result(n))
     path = make_checkpoint()
     result = runner.invoke(app, ["eval", str(path), "--samples", "100"])
     assert result.exit_code == 0, result.output
@@ -223,21 +222,21 @@ def test_eval_prints_the_table_and_writes_eval_json(
 
 
 def test_eval_json_prints_exactly_one_object(runner, make_checkpoint, monkeypatch) -> None:
-    monkeypatch.setattr(evaluation, "evaluate_skillset", lambda s, n, seed: fake_result(n))
+    monkeypatch.setattr(evaluation, "evaluate_skillset", lambda s, n, seed, backend: fake_result(n))
     path = make_checkpoint()
     result = runner.invoke(app, ["eval", str(path.parent), "--json", "--seed", "3"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     assert set(report) == {
         "nats", "stderr", "exp_nats", "h_z", "h_z_given_sn", "skills_executed",
-        "primitive_steps", "train_seconds", "backend", "devices", "env", "seed", "samples",
-        "checkpoint",
+        "primitive_steps", "train_seconds", "backend", "eval_backend", "devices", "env", "seed",
+        "samples", "checkpoint",
     }
     assert (report["seed"], report["skills_executed"], report["train_seconds"]) == (3, 192, 1.5)
 
 
 def test_eval_dump_writes_the_samples_file(runner, make_checkpoint, monkeypatch, tmp_path) -> None:
-    monkeypatch.setattr(evaluation, "evaluate_skillset", lambda s, n, seed: fake_result(n))
+    monkeypatch.setattr(evaluation, "evaluate_skillset", lambda s, n, seed, backend: fake_result(n))
     dump = tmp_path / "samples.npz"
     result = runner.invoke(
         app, ["eval", str(make_checkpoint()), "--samples", "50", "--dump", str(dump), "--json"]

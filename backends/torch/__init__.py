@@ -1,0 +1,28 @@
+"""The torch backend: stacked ``(W, b)`` tensors, batched matmuls over the copies, ``torch.optim``.
+
+The same learner as ``backends/jax/`` over the same shared core (:mod:`backends.core`): both
+estimators, the same config, metrics and checkpoint layout. Importing this package imports torch,
+so :func:`backends.get_backend` can say when it is missing.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch  # noqa: F401  (fails early, with the missing module's name, when torch is absent)
+
+from opeb_cli.config import Config
+
+
+class TorchBackend:
+    """The torch implementation of the :class:`backends.protocol.Backend` protocol."""
+
+    name = "torch"
+
+    def train(self, config: Config, hooks: Any) -> dict[str, Any]:
+        from backends.torch.learner import train
+
+        return train(config, hooks)
+
+
+BACKEND = TorchBackend()

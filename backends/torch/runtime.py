@@ -1,0 +1,77 @@
+"""How the torch backend runs on this machine: CPU threads, ``torch.compile``, devices reported.
+
+``OPEB_TORCH_THREADS`` sets torch's intra-op threads (default 1). Measured on the project's
+2-core machine: the update's matmuls are small (batch 64 to 256, 64 wide), so a second thread
+buys little when it is free and costs 7x to 140x when another process holds the other core,
+because every parallel op then waits for it (``docs/algorithm.md``, "What the
+parameter-specific copies cost").
+
+``OPEB_TORCH_COMPILE`` (default 1) compiles each training step whole with ``torch.compile``
+(inductor, C++ kernels): forward, ``torch.func`` gradient and optimiser in one graph, as ``jax.jit``
+does. The first call of each step compiles it (tens of seconds, cached on disk by inductor);
+``0`` runs the same functions eagerly (the tests do, to skip the compile). When compiling fails
+(no C++ compiler, say), the step warns once and runs eagerly.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+THREADS_VARIABLE = "OPEB_TORCH_THREADS"
+COMPILE_VARIABLE = "OPEB_TORCH_COMPILE"
+DEFAULT_THREADS = 1
+
+
+def configure_threads() -> int:
+    """Set torch's intra-op (and, once per process, inter-op) threads; return the count."""
+    threads = int(os.environ.get(THREADS_VARIABLE, DEFAULT_THREADS))
+    if threads < 1:
+        raise ValueError(f"{THREADS_VARIABLE} must be at least 1, got {threads}")
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:
+        pass  # already set, or inter-op work has started: it can be set once per process
+    return threads
+
+
+def describe_devices() -> str:
+    """The devices torch trains on, for the record: e.g. ``1 x cpu (1 thread)``."""
+    threads = torch.get_num_threads()
+    return f"1 x cpu ({threads} thread{'s' if threads != 1 else ''})"
+
+
+def compile_enabled() -> bool:
+    """Whether steps are compiled (``OPEB_TORCH_COMPILE``, default on)."""
+    return os.environ.get(COMPILE_VARIABLE, "1").strip().lower() not in ("0", "false", "no", "")
+
+
+def compiled(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn`` compiled with ``torch.compile`` when enabled; eager if compiling fails."""
+    if not compile_enabled():
+        return fn
+    compiled_fn = torch.compile(fn, dynamic=False)
+    current = [compiled_fn]
+
+    def call(*args: Any, **kwargs: Any) -> Any:
+        if current[0] is fn:
+            return fn(*args, **kwargs)
+        try:
+            return compiled_fn(*args, **kwargs)
+        except Exception as error:  # noqa: BLE001 (any compiler failure falls back to eager)
+            warnings.warn(
+                f"torch.compile failed ({type(error).__name__}: {str(error)[:200]}); "
+                f"running eagerly",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            current[0] = fn
+            return fn(*args, **kwargs)
+
+    return call

@@ -1,0 +1,81 @@
+"""The torch learner's state and its crossing to the checkpoint's flat named arrays.
+
+``State`` holds the skillset (``theta``: the policy's flat parameters, ``log_side``: log of the
+skill cube's side ``l``), the shared reward networks, the replay buffer and the standardisation
+of ``s_n``. :meth:`State.to_arrays` writes the layout of ``run.ckpt`` (the same names and shapes
+as the JAX backend), and :meth:`State.from_arrays` reads it back, whichever backend wrote it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from backends.torch import networks
+from backends.torch.networks import Layers
+from backends.torch.replay import Replay
+from environments import Environment
+from opeb_cli.config import Config, abstraction_encoder_sizes, policy_sizes_of
+
+
+@dataclass
+class State:
+    """Everything an update reads and changes, apart from the optimisers' states (plain tensors:
+    the steps are functional, ``torch.func`` takes the gradients)."""
+
+    theta: torch.Tensor
+    log_side: torch.Tensor
+    nets: dict[str, Layers]
+    replay: Replay
+    obs_stats: tuple[torch.Tensor, torch.Tensor]
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The checkpoint's named arrays."""
+        return {
+            "policy.theta": self.theta.numpy().copy(),
+            "skill_side.log_side": self.log_side.numpy().copy(),
+            "reward.obs_mean": self.obs_stats[0].numpy().copy(),
+            "reward.obs_std": self.obs_stats[1].numpy().copy(),
+            **networks.nets_to_arrays(self.nets),
+            **self.replay.to_arrays(),
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> State:
+        """A state from the checkpoint's named arrays (written by either backend)."""
+
+        def tensor(name: str) -> torch.Tensor:
+            return torch.tensor(np.asarray(arrays[name], dtype=np.float32))
+
+        return cls(
+            theta=tensor("policy.theta"),
+            log_side=tensor("skill_side.log_side").reshape(()),
+            nets=networks.nets_from_arrays(arrays),
+            replay=Replay.from_arrays(arrays),
+            obs_stats=(tensor("reward.obs_mean"), tensor("reward.obs_std")),
+        )
+
+
+def initial_state(config: Config, env: Environment, generator: torch.Generator) -> State:
+    """A fresh state: a small random policy, fresh reward networks, an empty replay buffer."""
+    layers = networks.init_mlp(generator, policy_sizes_of(config, env), config.policy.init_scale)
+    theta = torch.cat([torch.cat([w.reshape(-1), b]) for w, b in layers])
+    nets = networks.init_reward_networks(
+        generator,
+        env.action_dim,
+        env.obs_dim,
+        env.skill_dim,
+        config.reward.latent_dim,
+        config.reward.hidden,
+        config.reward.kl_critics,
+        abstraction_encoder_sizes(env),
+    )
+    return State(
+        theta=theta,
+        log_side=torch.tensor(float(np.log(config.skill_side.initial))),
+        nets=nets,
+        replay=Replay.empty(config.interaction.replay_capacity, env.obs_dim, env.action_dim),
+        obs_stats=(torch.zeros(env.obs_dim), torch.ones(env.obs_dim)),
+    )

@@ -1,0 +1,169 @@
+"""Optimisation steps shared by both estimators: the reward functions, the KL critics, the skillset.
+
+Each step is a pure function of tensors, differentiated with ``torch.func.grad_and_value`` and
+stepped with the functional optimisers of :mod:`backends.torch.optim`, so that
+:func:`backends.torch.runtime.compiled` can compile it whole (forward, backward and optimiser in
+one graph, as ``jax.jit`` does for the JAX backend). The small classes here hold what a step
+does not change (the task, step sizes, layouts) and the optimiser states between steps.
+
+- :class:`RewardFunctions`: one Adam step of Eq. 7 on the shared latent model, abstraction and
+  posterior, then one Adam step of every KL critic on the replay KL of its own batch;
+- :class:`SkillsetRule`: one step of ``theta`` (inner actor) and, when learned, of ``log l``
+  (outer actor) along a loss gradient, step sizes decaying linearly over the budget
+  (``policy.lr_final_fraction``), ``log l`` clipped to its bounds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from backends import core
+from backends.torch import draws as draw_lib
+from backends.torch import networks, objective, optim, runtime
+from backends.torch.objective import Problem
+from backends.torch.state import State
+from opeb_cli.config import Config
+
+Metrics = dict[str, torch.Tensor]
+
+
+def mean_metrics(rows: list[Metrics]) -> Metrics:
+    """Average a list of metric dicts, name by name."""
+    return {name: torch.mean(torch.stack([row[name] for row in rows])) for name in rows[0]}
+
+
+@dataclass(frozen=True)
+class RewardStep:
+    """One Eq.-7 step and one KL-critic step of one set of reward networks (pure)."""
+
+    problem: Problem
+    depths: dict[str, int]
+    kl_depth: int
+    schedule: optim.Schedule
+    kl_schedule: optim.Schedule
+
+    def __call__(self, params, kl_params, opt, kl_opt, theta, log_side, replay_a, replay_s_n,
+                 obs_stats, draws):
+        problem = self.problem
+        cand = torch.zeros(networks.CANDIDATE_FEATURES)
+        side = torch.exp(log_side)
+        a = problem.actions(theta, side * draws["u"])
+        a_r, s_r = replay_a[draws["replay"]], replay_s_n[draws["replay"]]
+
+        def loss(trainable):
+            nets = networks.unflatten(trainable, self.depths)
+            log_q, kl = objective.reward_function_terms(
+                problem, nets, a, draws["u"], side, draws["latent_noise"], a_r, s_r, obs_stats,
+                draws["kl_noise"], cand, cand,
+            )
+            log_q, kl = torch.mean(log_q), torch.mean(kl)
+            return -core.reward_function_objective(log_q, kl), (log_q, kl)
+
+        grads, (neg_j, (log_q, kl)) = torch.func.grad_and_value(loss, has_aux=True)(params)
+        params, opt = optim.step("adam", params, grads, opt, self.schedule)
+
+        nets = networks.unflatten(params, self.depths)
+        a_rk, s_rk = replay_a[draws["kl_replay"]], replay_s_n[draws["kl_replay"]]
+
+        def kl_loss(layers):
+            loss_value, target = objective.kl_critic_loss(
+                problem, networks.unflatten(layers, {"kl_critic": self.kl_depth})["kl_critic"],
+                nets, a_rk, s_rk, obs_stats, draws["kl_critic_noise"], cand,
+            )
+            return loss_value, target
+
+        kl_grads, (kl_loss_value, kl_target) = torch.func.grad_and_value(kl_loss, has_aux=True)(
+            kl_params
+        )
+        kl_params, kl_opt = optim.step("adam", kl_params, kl_grads, kl_opt, self.kl_schedule)
+        metrics = {
+            "objective": -neg_j,
+            "log_q_train": log_q,
+            "kl_replay": kl,
+            "kl_critic_loss": kl_loss_value,
+            "kl_critic_target": kl_target,
+        }
+        return params, kl_params, opt, kl_opt, metrics
+
+
+class RewardFunctions:
+    """The shared reward networks' steps at the current skillset, with their Adam states."""
+
+    def __init__(self, problem: Problem, config: Config, state: State) -> None:
+        self.names = networks.trainable_names(state.nets)
+        self.step_fn = runtime.compiled(
+            RewardStep(
+                problem,
+                networks.depths(state.nets, self.names),
+                len(state.nets["kl_critic"]),
+                optim.Schedule(config.reward.lr),
+                optim.Schedule(config.reward.kl_critic_lr),
+            )
+        )
+        self.opt = optim.init(networks.flatten(state.nets, self.names))
+        self.kl_opt = optim.init(networks.flatten(state.nets, ("kl_critic",)))
+
+    def step(self, state: State, draws: draw_lib.Draws) -> Metrics:
+        """One step of the shared networks in ``state`` (replaced by their new values)."""
+        params, kl_params, self.opt, self.kl_opt, metrics = self.step_fn(
+            networks.flatten(state.nets, self.names),
+            networks.flatten(state.nets, ("kl_critic",)),
+            self.opt,
+            self.kl_opt,
+            state.theta,
+            state.log_side,
+            state.replay.a,
+            state.replay.s_n,
+            state.obs_stats,
+            draws,
+        )
+        state.nets = {
+            **networks.unflatten(params, networks.depths(state.nets, self.names)),
+            "kl_critic": networks.unflatten(kl_params, {"kl_critic": len(state.nets["kl_critic"])})[
+                "kl_critic"
+            ],
+        }
+        return metrics
+
+    def round(self, state: State, draws: draw_lib.Draws) -> Metrics:
+        """One step per leading entry of ``draws``; the metrics averaged over the steps."""
+        steps = draws["u"].shape[0]
+        return mean_metrics([self.step(state, draw_lib.at(draws, i)) for i in range(steps)])
+
+
+@dataclass(frozen=True)
+class SkillsetRule:
+    """How the skillset moves: ``rule`` (adam or sgd) on ``theta``, Adam on ``log l``."""
+
+    rule: str
+    policy: optim.Schedule
+    side: optim.Schedule
+    learn_side: bool
+    bounds: tuple[float, float]
+
+    @classmethod
+    def from_config(cls, config: Config, rule: str, steps_per_update: int) -> SkillsetRule:
+        total = config.budget.updates * steps_per_update
+        final = config.policy.lr_final_fraction
+        return cls(
+            rule,
+            optim.Schedule(config.policy.lr, final, total),
+            optim.Schedule(config.skill_side.lr, final, total),
+            config.skill_side.learn,
+            (math.log(config.skill_side.minimum), math.log(config.skill_side.maximum)),
+        )
+
+    def init(self, theta: torch.Tensor, log_side: torch.Tensor) -> tuple:
+        return optim.init([theta], self.rule), optim.init([log_side])
+
+    def descend(self, theta, log_side, g_theta, g_side, opts):
+        """One step along the loss gradients ``g_theta``, ``g_side``; returns the new values."""
+        policy_opt, side_opt = opts
+        (theta,), policy_opt = optim.step(self.rule, [theta], [g_theta], policy_opt, self.policy)
+        if self.learn_side:
+            (log_side,), side_opt = optim.step("adam", [log_side], [g_side], side_opt, self.side)
+            log_side = torch.clamp(log_side, *self.bounds)
+        return theta, log_side, (policy_opt, side_opt)

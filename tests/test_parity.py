@@ -1,0 +1,322 @@
+"""The torch backend against the JAX backend: the same numbers from the same inputs.
+
+One update is a deterministic function of the learner state and its random inputs. JAX draws
+those inputs from a key inside its jitted update; :func:`jax_pathwise_draws` and
+:func:`jax_per_parameter_draws` draw the same arrays from the same key, following the key
+schedule of ``backends/jax/pathwise.py`` and ``backends/jax/per_parameter.py`` (and JAX's own
+``replay.sample`` for the replay indices), and hand them to the torch update. Both backends start
+from the same arrays (the JAX learner's initial state and two interaction phases, through the
+checkpoint layout); after two updates their metrics, skillset, reward networks and inner critics
+must agree to float32 tolerance. The environments must give the same ``s_n`` for the same noise
+on NumPy, JAX and torch arrays. A checkpoint the JAX learner wrote is evaluated and drawn with
+torch.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+
+import numpy as np
+import pytest
+
+jax = pytest.importorskip("jax")
+torch = pytest.importorskip("torch")
+
+import jax.numpy as jnp  # noqa: E402
+
+import environments  # noqa: E402
+import presets  # noqa: E402
+from backends.jax import learner as jax_learner  # noqa: E402
+from backends.jax import replay as jax_replay  # noqa: E402
+from backends.torch import learner as torch_learner  # noqa: E402
+from backends.torch.state import State  # noqa: E402
+from opeb_cli import evaluation  # noqa: E402
+from opeb_cli.app import app  # noqa: E402
+from opeb_cli.checkpoint import Checkpoint, save_checkpoint  # noqa: E402
+from opeb_cli.config import Config  # noqa: E402
+
+RTOL, ATOL = 2e-4, 2e-5
+
+
+@pytest.fixture(autouse=True)
+def eager_torch(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Compare the eager functions (the compiled ones are checked in test_torch_learner.py)."""
+    monkeypatch.setenv("OPEB_TORCH_COMPILE", "0")
+
+
+def tiny_config(**overrides) -> Config:
+    raw = presets.load("smoke")
+    raw.update(
+        {
+            "budget": {"updates": 4},
+            "interaction": {"skills_per_phase": 32, "replay_capacity": 48, "recent_fraction": 0.5},
+            "policy": {"hidden": [4], "lr": 3e-3, "lr_final_fraction": 0.5, "steps_per_update": 2,
+                       "batch": 16},
+            "skill_side": {"learn": True, "lr": 1e-2},
+            "reward": {"inner_steps": 4, "batch": 16, "kl_critics": 2, "hidden": [16, 16]},
+            "per_parameter": {"inner_steps": 2, "batch": 8, "candidates": 2, "copy_lr": 1e-3},
+        }
+    )
+    config = Config.model_validate(raw)
+    return config.model_copy(update=overrides) if overrides else config
+
+
+def with_section(config: Config, section: str, **values) -> Config:
+    part = getattr(config, section).model_copy(update=values)
+    return config.model_copy(update={section: part})
+
+
+# --- the JAX update's random inputs, drawn from its key -------------------------------------
+
+
+def replay_indices(learner, buffer: dict, key, shape: tuple[int, ...]):
+    """The indices JAX's ``replay.sample`` picks: sample a buffer that stores its own indices."""
+    capacity = buffer["a"].shape[0]
+    numbered = {**buffer, "a": jnp.arange(capacity), "s_n": jnp.arange(capacity)}
+    problem = learner.problem
+    index, _ = jax_replay.sample(
+        numbered, key, shape, problem.replay_recent, problem.replay_recent_fraction
+    )
+    return index
+
+
+def reward_step_draws(learner, buffer: dict, key, batch: int, copies: int | None = None) -> dict:
+    """``steps.reward_function_step``'s draws (with ``copies``: ``per_parameter.copy_step``'s)."""
+    config, skill = learner.config, learner.env.skill_dim
+    latent, members = config.reward.latent_dim, config.reward.kl_critics
+    if copies is None:
+        k_u, k_e, k_r, k_n, k_kr, k_kn = jax.random.split(key, 6)
+        extra = {}
+    else:
+        k_eps, k_u, k_e, k_r, k_n, k_kr, k_kn = jax.random.split(key, 7)
+        extra = {"eps": jax.random.normal(k_eps, (copies,))}
+    return {
+        "u": jax.random.uniform(k_u, (batch, skill)) - 0.5,
+        "latent_noise": jax.random.normal(k_e, (batch, latent)),
+        "replay": replay_indices(learner, buffer, k_r, (batch,)),
+        "kl_noise": jax.random.normal(k_n, (batch, latent)),
+        "kl_replay": replay_indices(learner, buffer, k_kr, (members, batch)),
+        "kl_critic_noise": jax.random.normal(k_kn, (members, batch, latent)),
+        **extra,
+    }
+
+
+def skill_draws(learner, key, batch: int) -> dict:
+    k_u, k_e = jax.random.split(key)
+    return {
+        "u": jax.random.uniform(k_u, (batch, learner.env.skill_dim)) - 0.5,
+        "latent_noise": jax.random.normal(k_e, (batch, learner.config.reward.latent_dim)),
+    }
+
+
+def stacked(rows: list[dict]) -> dict:
+    return {name: jnp.stack([row[name] for row in rows]) for name in rows[0]}
+
+
+def to_torch(tree):
+    if isinstance(tree, dict):
+        return {name: to_torch(value) for name, value in tree.items()}
+    array = np.asarray(tree)
+    return torch.from_numpy(array.astype(np.int64 if array.dtype.kind == "i" else np.float32))
+
+
+@functools.cache
+def jitted_draws(learner, kind: str, batch: int, candidates: int | None = None):
+    """One step's draws as a jitted function of its key (of a stack of keys, for the copies)."""
+    if kind == "skillset":
+        return jax.jit(lambda key: skill_draws(learner, key, batch))
+    one = functools.partial(reward_step_draws, learner, batch=batch, copies=candidates)
+    if candidates is None:
+        return jax.jit(lambda key, buffer: one(buffer, key))
+    return jax.jit(jax.vmap(lambda key, buffer: one(buffer, key), in_axes=(0, None)))
+
+
+def jax_pathwise_draws(learner, key) -> dict:
+    """``pathwise.make_update``'s draws: per round, ``every`` reward steps then a skillset step."""
+    config, buffer = learner.config, learner.state["replay"]
+    rounds = min(config.policy.steps_per_update, config.reward.inner_steps)
+    every = max(1, config.reward.inner_steps // rounds)
+    reward_draws = jitted_draws(learner, "reward", config.reward.batch)
+    skill = jitted_draws(learner, "skillset", config.policy.batch)
+    reward, skills = [], []
+    for round_key in jax.random.split(key, rounds):
+        k_reward, k_skill = jax.random.split(round_key)
+        reward.append(stacked([reward_draws(k, buffer) for k in jax.random.split(k_reward, every)]))
+        skills.append(skill(k_skill))
+    return to_torch({"reward": stacked(reward), "skillset": stacked(skills)})
+
+
+def jax_per_parameter_draws(learner, key, n_copies: int) -> dict:
+    """``per_parameter.make_update``'s draws: shared steps, copies' steps, two reward batches."""
+    config, buffer, pp = learner.config, learner.state["replay"], learner.config.per_parameter
+    reward_draws = jitted_draws(learner, "reward", config.reward.batch)
+    copy_draws = jitted_draws(learner, "reward", pp.batch, pp.candidates)
+    skill = jitted_draws(learner, "skillset", config.reward.batch)
+    k_shared, k_copies, k_path, k_report = jax.random.split(key, 4)
+    return to_torch({
+        "shared": stacked([
+            reward_draws(k, buffer)
+            for k in jax.random.split(k_shared, config.reward.inner_steps)
+        ]),
+        "copies": stacked([
+            copy_draws(jax.random.split(step_key, n_copies), buffer)
+            for step_key in jax.random.split(k_copies, pp.inner_steps)
+        ]),
+        "pathwise": skill(k_path),
+        "report": skill(k_report),
+    })
+
+
+# --- the comparison ------------------------------------------------------------------------
+
+
+PATHWISE = with_section(tiny_config(), "reward", kl_estimator="one-sample")
+PER_PARAMETER = with_section(
+    with_section(tiny_config(estimator="per-parameter"), "policy", optimizer="sgd"),
+    "reward", kl_critics=1,
+)
+
+
+@pytest.fixture(scope="module")
+def jax_learners() -> dict:
+    """One JAX learner per config (its jitted update compiles once), with two phases of replay.
+
+    The two interaction phases run in torch from the JAX learner's initial parameters (the same
+    replay for both backends, without compiling JAX's interaction functions).
+    """
+    learners = {}
+    for config in (PATHWISE, PER_PARAMETER):
+        jl = jax_learner.Learner(config)
+        tl = torch_learner.Learner(config)
+        tl.state = State.from_arrays(jl.arrays())
+        tl.interact()
+        tl.interact()
+        arrays = tl.arrays()
+        replay = {name: jnp.asarray(arrays[f"replay.{name}"]) for name in jl.state["replay"]}
+        stats = (jnp.asarray(arrays["reward.obs_mean"]), jnp.asarray(arrays["reward.obs_std"]))
+        jl.state = {**jl.state, "replay": replay, "obs_stats": stats}
+        learners[config.estimator] = (jl, jl.state)
+    return learners
+
+
+def twins(jax_learners: dict, estimator: str):
+    """The JAX learner at its starting state, and a torch estimator on the same arrays."""
+    jl, start = jax_learners[estimator]
+    jl.state = start
+    state = State.from_arrays(jl.arrays())
+    problem = torch_learner.make_problem(jl.config, jl.env)
+    return jl, state, torch_learner.make_estimator(problem, jl.config, state)
+
+
+def assert_close_arrays(jax_arrays: dict, torch_arrays: dict) -> None:
+    """Every array torch writes matches JAX's array of that name."""
+    shared = {name for name in jax_arrays if not name.startswith("state.")}
+    assert shared <= set(torch_arrays), sorted(shared - set(torch_arrays))
+    for name, value in torch_arrays.items():
+        expected = jax_arrays[name]
+        assert value.shape == expected.shape and value.dtype == expected.dtype, name
+        np.testing.assert_allclose(value, expected, rtol=RTOL, atol=ATOL, err_msg=name)
+
+
+# Ratios of differences of nearly equal numbers: the median over copies of |mean slope| / its
+# standard error (slopes are antithetic finite differences), and a cosine of such slopes.
+SENSITIVE = {"critic_slope_snr_median": 1e-2, "gradient_cosine_vs_pathwise": 1e-2}
+
+
+def assert_close_metrics(jax_metrics: dict, torch_metrics: dict) -> None:
+    assert set(jax_metrics) == set(torch_metrics)
+    for name, expected in jax_metrics.items():
+        np.testing.assert_allclose(
+            float(torch_metrics[name]), float(expected), rtol=SENSITIVE.get(name, 1e-3),
+            atol=1e-4, err_msg=name,
+        )
+
+
+def test_pathwise_updates_agree_with_jax(jax_learners) -> None:
+    # Two KL critics (the ensemble's spread), the one-sample replay KL, a learned, decaying side.
+    jl, state, estimator = twins(jax_learners, "pathwise")
+    initial = state.to_arrays()
+    for seed in (11, 12):
+        key = jax.random.PRNGKey(seed)
+        draws = jax_pathwise_draws(jl, key)
+        jl.state, jax_metrics = jl.update(jl.state, key)
+        torch_metrics = estimator.update(state, draws)
+        assert_close_metrics(jax_metrics, torch_metrics)
+    assert_close_arrays(jl.arrays(), state.to_arrays())
+    for name in ("policy.theta", "skill_side.log_side", "reward.posterior.0.weight"):
+        assert not np.allclose(state.to_arrays()[name], initial[name], atol=1e-4), name
+
+
+def test_per_parameter_updates_agree_with_jax(jax_learners) -> None:
+    # 71 copies, 2 antithetic pairs each, Adam fine-tuning of the copies, SGD on theta.
+    jl, state, estimator = twins(jax_learners, "per-parameter")
+    for seed in (21, 22):
+        key = jax.random.PRNGKey(seed)
+        draws = jax_per_parameter_draws(jl, key, estimator.n_copies)
+        jl.state, jax_metrics = jl.update(jl.state, key)
+        torch_metrics = estimator.update(state, draws)
+        assert_close_metrics(jax_metrics, torch_metrics)
+        np.testing.assert_allclose(
+            estimator.kappa.numpy(), np.asarray(jl.state["kappa"]), rtol=RTOL, atol=ATOL
+        )
+    assert_close_arrays(jl.arrays(), state.to_arrays())
+
+
+def test_the_parity_check_notices_a_different_draw(jax_learners) -> None:
+    """Guard against a vacuous comparison: other skills give other parameters."""
+    jl, state, estimator = twins(jax_learners, "pathwise")
+    key = jax.random.PRNGKey(11)
+    draws = jax_pathwise_draws(jl, key)
+    draws["skillset"]["u"] = torch.flip(draws["skillset"]["u"], dims=(1,))
+    jl.state, _ = jl.update(jl.state, key)
+    estimator.update(state, draws)
+    with pytest.raises(AssertionError):
+        assert_close_arrays(jl.arrays(), state.to_arrays())
+
+
+def test_a_jax_trained_checkpoint_is_evaluated_and_drawn_with_torch(
+    jax_learners, runner, tmp_path, monkeypatch
+) -> None:
+    jl, start = jax_learners["pathwise"]
+    jl.state, _ = jl.update(start, jax.random.PRNGKey(5))
+    meta = {"config": jl.config.model_dump(mode="json"), "env": jl.config.env,
+            "backend": "jax", "estimator": jl.config.estimator, "counters": {"updates": 1}}
+    path = save_checkpoint(tmp_path / "run" / "run.ckpt", Checkpoint(meta, jl.arrays()))
+    monkeypatch.setattr(
+        evaluation, "score_samples", functools.partial(evaluation.score_samples, steps=200)
+    )
+    result = runner.invoke(app, ["eval", str(path), "--samples", "1000", "--json",
+                                 "--backend", "torch"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert (report["backend"], report["eval_backend"]) == ("jax", "torch")
+    assert np.isfinite(report["nats"])
+    out = tmp_path / "entropies.png"
+    result = runner.invoke(app, ["viz", "entropies", str(path), "--backend", "torch",
+                                 "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert out.stat().st_size > 10_000
+
+
+# --- environments --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", environments.names())
+def test_environments_give_the_same_s_n_on_numpy_jax_and_torch(name: str) -> None:
+    env = environments.get_environment(name)
+    rng = np.random.default_rng(7)
+    low, high = env.action_low, env.action_high
+    a = rng.uniform(1.2 * low, 1.2 * high, (64, env.action_dim)).astype(np.float32)
+    noise = env.sample_noise(rng, 64)
+    s_np, truth_np = env.execute(a, noise)
+    s_jax, truth_jax = jax.jit(env.execute)(jnp.asarray(a), {k: jnp.asarray(v) for k, v in
+                                                             noise.items()})
+    s_torch, truth_torch = env.execute(
+        torch.from_numpy(a), {k: torch.from_numpy(v) for k, v in noise.items()}
+    )
+    assert s_np.shape == (64, env.obs_dim)
+    for s, truth in ((np.asarray(s_jax), np.asarray(truth_jax)),
+                     (s_torch.numpy(), truth_torch.numpy())):
+        np.testing.assert_allclose(s, s_np, atol=1e-6)
+        np.testing.assert_allclose(truth, truth_np, atol=1e-6)

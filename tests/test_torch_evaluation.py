@@ -1,0 +1,59 @@
+"""The torch posterior fit against the JAX one: the same protocol gives the same nats.
+
+The two fits share the samples and the split (NumPy, from the seed) but draw their initial
+weights and minibatches with their own generators, so they agree up to optimisation noise. On a
+skillset whose posterior the fit resolves within its steps, that noise is below the estimate's
+standard error (measured: 0.2 to 0.7 standard errors over seeds 0 to 3).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("jax")
+pytest.importorskip("torch")
+
+from test_evaluation import FOUR_ROOMS, HandMadeSkillset  # noqa: E402
+
+from opeb_cli import evaluation  # noqa: E402
+
+
+def test_torch_and_jax_fits_agree_within_the_standard_error() -> None:
+    # Offsets spread over 0.05 x 0.05 against step noise 0.003: a broad, quickly fitted posterior.
+    samples = evaluation.collect_samples(HandMadeSkillset(side=1.0, spread=0.05), 5_000, seed=0)
+    results = {
+        backend: evaluation.score_samples(
+            samples.z, samples.s_n, samples.l, 2, seed=0, steps=1000, backend=backend
+        )
+        for backend in ("jax", "torch")
+    }
+    jax_result, torch_result = results["jax"], results["torch"]
+    assert 1.0 < jax_result.nats < 1.8
+    assert abs(torch_result.nats - jax_result.nats) < jax_result.stderr
+    np.testing.assert_array_equal(torch_result.test_index, jax_result.test_index)
+
+
+def test_torch_fit_is_deterministic_for_a_seed_and_keeps_its_best_step() -> None:
+    samples = evaluation.collect_samples(HandMadeSkillset(side=1.0, spread=0.64), 600, seed=2)
+    first, again = (
+        evaluation.score_samples(
+            samples.z, samples.s_n, samples.l, 2, seed=2, steps=150, eval_every=50,
+            backend="torch",
+        )
+        for _ in range(2)
+    )
+    assert first.summary() == again.summary()
+    assert first.best_step in (50, 100, 150)
+
+
+def test_torch_fit_reads_images_through_the_encoder() -> None:
+    rng = np.random.default_rng(0)
+    z = rng.uniform(-0.5, 0.5, (200, 2)).astype(np.float32)
+    images = rng.uniform(0, 1, (200, 13 * 13 * 3)).astype(np.float32)
+    result = evaluation.score_samples(
+        z, images, 1.0, 2, seed=0, steps=20, eval_every=10, image_shape=(13, 13, 3),
+        backend="torch",
+    )
+    assert np.isfinite(result.nats) and result.test_log_q.shape == (40,)
+    assert FOUR_ROOMS.image_shape is None
