@@ -112,9 +112,10 @@ def train(
 
     --resume continues a run exactly, in its own folder, with its own config and random state.
 
-    With --resume only budget.* and logging.* may change (--set budget.updates=N extends a run).
+    With --resume only budget.*, logging.* and the backend may change (--set budget.updates=N
+    extends a run; --backend torch continues a JAX run under torch).
 
-    With --resume, --env, --backend, --seed or --set values that change anything else are refused.
+    With --resume, --env, --seed or --set values that change anything else are refused.
 
     With --resume, --preset, --config and --out are refused.
 

@@ -1,9 +1,11 @@
 """``opeb train --resume``: which run and checkpoint, which config, and the run folder made ready.
 
 A resumed run takes its config from the checkpoint. Only ``budget.*`` (to extend a run, e.g.
-``--set budget.updates=4000``; a longer budget also stretches a decaying step size from there on)
-and ``logging.*`` (how often to log, evaluate and checkpoint) may change. ``--env``, ``--backend``,
-``--seed`` and ``--set`` values equal to the run's are accepted; any other change is refused with
+``--set budget.updates=4000``; a longer budget also stretches a decaying step size from there on),
+``logging.*`` (how often to log, evaluate and checkpoint) and ``backend`` (``--backend torch``
+continues a JAX run under torch from the same arrays; the random stream then restarts from the
+run's key) may change. ``--env``, ``--seed`` and ``--set`` values equal to the run's are
+accepted; any other change is refused with
 one line naming the key, as are ``--preset``, ``--config`` and ``--out``, which would rebuild the
 config or move the run. Everything is checked before a file is touched.
 
@@ -32,7 +34,7 @@ from opeb_cli.checkpoint import Checkpoint, CheckpointError, load_checkpoint, sa
 from opeb_cli.config import Config
 from opeb_cli.resolve import ConfigError, deep_merge, describe_validation_error, parse_sets
 
-RESUMABLE = ("budget", "logging")
+RESUMABLE = ("budget", "logging", "backend")
 CHECKPOINT_NAME = "run.ckpt"
 
 
@@ -124,7 +126,7 @@ def plan_resume(
         if key.split(".")[0] not in RESUMABLE:
             raise ConfigError(
                 f"--resume cannot change {key!r} ({before!r} -> {after!r}): it would no longer "
-                "be the same run; only budget.* and logging.* may change"
+                "be the same run; only budget.*, logging.* and the backend may change"
             )
     counters = checkpoint.counters
     done = int(counters.get("updates", 0))

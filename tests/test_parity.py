@@ -33,7 +33,7 @@ from backends.torch import learner as torch_learner  # noqa: E402
 from backends.torch.state import State  # noqa: E402
 from opeb_cli import evaluation  # noqa: E402
 from opeb_cli.app import app  # noqa: E402
-from opeb_cli.checkpoint import Checkpoint, save_checkpoint  # noqa: E402
+from opeb_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint  # noqa: E402
 from opeb_cli.config import Config  # noqa: E402
 
 RTOL, ATOL = 2e-4, 2e-5
@@ -209,11 +209,18 @@ def twins(jax_learners: dict, estimator: str):
     return jl, state, torch_learner.make_estimator(problem, jl.config, state)
 
 
+def full_arrays(state: State, estimator) -> dict:
+    """The torch learner's checkpoint arrays: its state and its optimisers' (``state.*``)."""
+    return {**state.to_arrays(), **estimator.state_arrays(state)}
+
+
 def assert_close_arrays(jax_arrays: dict, torch_arrays: dict) -> None:
     """Every array torch writes matches JAX's array of that name."""
-    shared = {name for name in jax_arrays if not name.startswith("state.")}
+    shared = {name for name in jax_arrays if name != "state.rng_key"}
     assert shared <= set(torch_arrays), sorted(shared - set(torch_arrays))
     for name, value in torch_arrays.items():
+        if name == "state.rng_key":
+            continue
         expected = jax_arrays[name]
         assert value.shape == expected.shape and value.dtype == expected.dtype, name
         np.testing.assert_allclose(value, expected, rtol=RTOL, atol=ATOL, err_msg=name)
@@ -243,7 +250,7 @@ def test_pathwise_updates_agree_with_jax(jax_learners) -> None:
         jl.state, jax_metrics = jl.update(jl.state, key)
         torch_metrics = estimator.update(state, draws)
         assert_close_metrics(jax_metrics, torch_metrics)
-    assert_close_arrays(jl.arrays(), state.to_arrays())
+    assert_close_arrays(jl.arrays(), full_arrays(state, estimator))
     for name in ("policy.theta", "skill_side.log_side", "reward.posterior.0.weight"):
         assert not np.allclose(state.to_arrays()[name], initial[name], atol=1e-4), name
 
@@ -260,7 +267,7 @@ def test_per_parameter_updates_agree_with_jax(jax_learners) -> None:
         np.testing.assert_allclose(
             estimator.kappa.numpy(), np.asarray(jl.state["kappa"]), rtol=RTOL, atol=ATOL
         )
-    assert_close_arrays(jl.arrays(), state.to_arrays())
+    assert_close_arrays(jl.arrays(), full_arrays(state, estimator))
 
 
 def test_the_parity_check_notices_a_different_draw(jax_learners) -> None:
@@ -272,7 +279,58 @@ def test_the_parity_check_notices_a_different_draw(jax_learners) -> None:
     jl.state, _ = jl.update(jl.state, key)
     estimator.update(state, draws)
     with pytest.raises(AssertionError):
-        assert_close_arrays(jl.arrays(), state.to_arrays())
+        assert_close_arrays(jl.arrays(), full_arrays(state, estimator))
+
+
+@pytest.mark.parametrize("estimator", ["pathwise", "per-parameter"])
+def test_a_jax_run_resumes_under_torch_and_its_next_update_agrees(
+    jax_learners, estimator: str
+) -> None:
+    """Parameters, replay, optimiser moments and counts, inner critics and counters carry over."""
+    jl, start = jax_learners[estimator]
+    jl.state, _ = jl.update(start, jax.random.PRNGKey(31))
+    arrays = jl.arrays()
+    counters = {"updates": 1, "skills_executed": 64, "primitive_steps": 320, "train_seconds": 2.0}
+    tl = torch_learner.Learner(jl.config)
+    note = tl.restore(arrays, counters)
+    assert note is not None and "reseeded" in note
+    restored = tl.arrays()
+    assert set(restored) == set(arrays)
+    for name, value in arrays.items():
+        if name != "state.rng_key":
+            np.testing.assert_array_equal(restored[name], value, err_msg=name)
+    assert tl.counters["updates"] == 1 and tl.counters["train_seconds"] == 2.0
+    key = jax.random.PRNGKey(32)
+    if estimator == "pathwise":
+        draws = jax_pathwise_draws(jl, key)
+    else:
+        draws = jax_per_parameter_draws(jl, key, tl.estimator.n_copies)
+    jl.state, jax_metrics = jl.update(jl.state, key)
+    assert_close_metrics(jax_metrics, tl.estimator.update(tl.state, draws))
+    assert_close_arrays(jl.arrays(), {
+        name: value for name, value in tl.arrays().items() if name != "state.rng_key"
+    })
+
+
+def test_a_jax_run_folder_resumes_under_torch_from_the_command_line(
+    jax_learners, runner, workdir, monkeypatch
+) -> None:
+    monkeypatch.setenv("OPEB_TORCH_COMPILE", "0")
+    jl, start = jax_learners["pathwise"]
+    jl.state, _ = jl.update(start, jax.random.PRNGKey(41))
+    counters = {"updates": 1, "skills_executed": 64, "primitive_steps": 320,
+                "train_seconds": 1.0, "devices": "1 x cpu"}
+    meta = {"config": jl.config.model_dump(mode="json"), "env": jl.config.env,
+            "backend": "jax", "algo": "opeb", "estimator": "pathwise", "counters": counters}
+    save_checkpoint(workdir / "run" / "run.ckpt", Checkpoint(meta, jl.arrays()))
+    result = runner.invoke(app, ["train", "--resume", "run", "--backend", "torch",
+                                 "--set", "budget.updates=3"])
+    assert result.exit_code == 0, result.output
+    resumed = load_checkpoint(workdir / "run")
+    assert resumed.meta["backend"] == "torch"
+    assert resumed.counters["updates"] == 3 and resumed.counters["skills_executed"] == 64 + 2 * 32
+    assert resumed.arrays["state.policy_opt.adam.count"] == 3 * 2  # two skillset steps a round
+    assert resumed.arrays["replay.size"] == 48
 
 
 def test_a_jax_trained_checkpoint_is_evaluated_and_drawn_with_torch(

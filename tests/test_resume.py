@@ -72,7 +72,6 @@ def fake_run(runner, workdir, fake_backend) -> Path:
         (["--set", "reward.lr=0.5"], "--resume cannot change 'reward.lr' (0.001 -> 0.5)"),
         (["--set", "estimator=per-parameter"], "cannot change 'estimator'"),
         (["--seed", "5"], "cannot change 'seed' (0 -> 5)"),
-        (["--backend", "torch"], "cannot change 'backend'"),
         (["--set", "policy.hidden=[8]"], "cannot change 'policy.hidden'"),
         (["--env", "elsewhere"], "is a checkpoint of environment 'four-rooms', not 'elsewhere'"),
         (["--preset", "smoke"], "drop --preset"),

@@ -74,6 +74,19 @@ def test_torch_run_is_evaluated_and_drawn_with_jax(
     draw(runner, workdir / "run", "jax")
 
 
+def test_torch_run_resumes_under_torch(runner, workdir, eager_torch) -> None:
+    args = ["train", "--preset", "smoke", "--backend", "torch", "--set", "budget.updates=4",
+            "--set", "logging.checkpoint_every=2", "--set", "logging.log_every=1"]
+    assert runner.invoke(app, [*args, "--out", "run"]).exit_code == 0
+    result = runner.invoke(app, ["train", "--resume", "run", "--set", "budget.updates=6"])
+    assert result.exit_code == 0, result.output
+    checkpoint = load_checkpoint(workdir / "run")
+    assert checkpoint.counters["updates"] == 6 and checkpoint.meta["backend"] == "torch"
+    lines = (workdir / "run" / "metrics.jsonl").read_text().splitlines()
+    rows = [json.loads(line) for line in lines]
+    assert [row["updates"] for row in rows] == [1, 2, 3, 4, 5, 6]
+
+
 def test_policies_run_alike_on_numpy_jax_and_torch(make_checkpoint) -> None:
     from backends.arrays import on_backend
 

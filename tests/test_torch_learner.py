@@ -77,9 +77,9 @@ def test_every_environment_trains_and_writes_the_checkpoint_layout(
         expected_actions = learner.problem.actions(learner.state.theta, torch.from_numpy(z))
     np.testing.assert_allclose(skillset.actions(z), expected_actions.numpy(), atol=1e-6)
     again = State.from_arrays(arrays).to_arrays()
-    assert set(again) == set(arrays)
-    for name, value in arrays.items():
-        np.testing.assert_array_equal(again[name], value, err_msg=name)
+    assert set(again) == {name for name in arrays if not name.startswith("state.")}
+    for name, value in again.items():
+        np.testing.assert_array_equal(value, arrays[name], err_msg=name)
 
 
 def test_a_seed_makes_the_run_deterministic(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -138,3 +138,41 @@ def test_draws_index_only_stored_transitions() -> None:
     assert draws["replay"].max() < learner.state.replay.size
     assert draws["kl_replay"].shape == (50, 3, 16)
     assert -0.5 <= float(draws["u"].min()) and float(draws["u"].max()) < 0.5
+
+
+@pytest.mark.parametrize("estimator", ["pathwise", "per-parameter"])
+def test_a_restored_learner_continues_exactly(
+    estimator: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv(runtime.COMPILE_VARIABLE, "0")
+    config = tiny_config("four-rooms", estimator)
+    straight = torch_learner.Learner(config)
+    for _ in range(4):
+        straight.step()
+    first = torch_learner.Learner(config)
+    for _ in range(2):
+        first.step()
+    arrays, counters = first.arrays(), dict(first.counters)
+    assert {"state.rng_key", "state.policy_opt.schedule.count"} <= set(arrays)
+    resumed = torch_learner.Learner(config)
+    assert resumed.restore(arrays, counters) is None
+    for _ in range(2):
+        resumed.step()
+    assert resumed.counters["updates"] == 4
+    assert resumed.counters["skills_executed"] == straight.counters["skills_executed"]
+    expected = straight.arrays()
+    for name, value in resumed.arrays().items():
+        np.testing.assert_array_equal(value, expected[name], err_msg=name)
+
+
+def test_restore_refuses_a_checkpoint_without_the_learner_state() -> None:
+    from opeb_cli.checkpoint import CheckpointError
+
+    learner = torch_learner.Learner(tiny_config("four-rooms", "pathwise"))
+    arrays = {k: v for k, v in learner.arrays().items() if not k.startswith("state.")}
+    with pytest.raises(CheckpointError, match="can be evaluated but not resumed"):
+        learner.restore(arrays, dict(learner.counters))
+    arrays = learner.arrays()
+    arrays["policy.theta"] = arrays["policy.theta"][:-1]
+    with pytest.raises(CheckpointError, match="'policy.theta' is float32"):
+        learner.restore(arrays, dict(learner.counters))

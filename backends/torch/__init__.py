@@ -11,6 +11,7 @@ from typing import Any
 
 import torch  # noqa: F401  (fails early, with the missing module's name, when torch is absent)
 
+from backends.protocol import ResumeState
 from opeb_cli.config import Config
 
 
@@ -19,10 +20,12 @@ class TorchBackend:
 
     name = "torch"
 
-    def train(self, config: Config, hooks: Any) -> dict[str, Any]:
+    def train(
+        self, config: Config, hooks: Any, resume: ResumeState | None = None
+    ) -> dict[str, Any]:
         from backends.torch.learner import train
 
-        return train(config, hooks)
+        return train(config, hooks, resume)
 
 
 BACKEND = TorchBackend()

@@ -5,24 +5,28 @@ policy's greedy actions, checks them, runs them in the environment (its pure arr
 here on torch tensors) and stores ``(s0, a, s_n)``; before the update it measures the KL on those
 fresh on-policy transitions beside the KL critic's prediction for the same actions. Phase 2 draws
 the update's random inputs with the run's ``torch.Generator`` and hands them to the estimator's
-update. Metrics, quick independent evaluations and checkpoints go through the hooks.
+update, accepted only when every metric, parameter and optimiser state is finite. Metrics,
+quick independent evaluations and checkpoints go through the hooks; a run resumes from a
+checkpoint's full state (:mod:`backends.torch.resume`), written by this backend or by JAX.
 """
 
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Any
 
 import numpy as np
 import torch
 
 from backends.core import count_parameters
-from backends.protocol import TrainingHooks
-from backends.torch import objective, runtime
+from backends.protocol import ResumeState, TrainingHooks
+from backends.torch import objective, resume, runtime
 from backends.torch.networks import CANDIDATE_FEATURES
 from backends.torch.pathwise import Pathwise
 from backends.torch.state import State, initial_state
 from environments import Environment, NonFiniteActionError, get_environment
+from opeb_cli.checkpoint import RNG_KEY, CheckpointError
 from opeb_cli.config import (
     Config,
     policy_sizes_of,
@@ -100,6 +104,27 @@ class Learner:
     def n_theta(self) -> int:
         return count_parameters(self.problem.policy_sizes)
 
+    def restore(self, arrays: dict[str, np.ndarray], counters: dict[str, Any]) -> str | None:
+        """Continue from a checkpoint's arrays and counters (raises ``CheckpointError``).
+
+        Returns a note when the random state could not be carried over (a JAX run's key).
+        """
+        resume.check_layout(arrays, self.arrays())
+        self.state = State.from_arrays(arrays)
+        self.estimator.load_state_arrays(self.state, arrays)
+        note = resume.restore_generator(self.generator, arrays.get(RNG_KEY))
+        for name, kind in (
+            ("updates", int),
+            ("skills_executed", int),
+            ("primitive_steps", int),
+            ("train_seconds", float),
+        ):
+            value = counters.get(name)
+            if not isinstance(value, int | float) or isinstance(value, bool):
+                raise CheckpointError(f"the checkpoint's counters lack {name!r}")
+            self.counters[name] = kind(value)
+        return note
+
     def interact(self) -> dict[str, float]:
         """Phase 1: execute one batch of skills greedily and store the transitions."""
         state, env = self.state, self.env
@@ -111,12 +136,13 @@ class Learner:
             env.validate_actions(a.numpy())
         except NonFiniteActionError as error:
             raise NonFiniteTrainingError(
-                f"update {self.counters['updates']}: the policy's actions are not finite ({error})"
+                f"update {self.counters['updates'] + 1}: the policy's actions are not finite "
+                f"({error})"
             ) from None
         s_n, _ = env.execute(a, draw_noise(env, self.generator, batch))
         if not bool(torch.all(torch.isfinite(s_n))):
             raise NonFiniteTrainingError(
-                f"update {self.counters['updates']}: {env.name} returned non-finite s_n"
+                f"update {self.counters['updates'] + 1}: {env.name} returned non-finite s_n"
             )
         if self.counters["skills_executed"] == 0:
             std = torch.clamp(torch.std(s_n, dim=0, correction=0), min=1e-2)
@@ -149,11 +175,11 @@ class Learner:
         metrics = {
             name: float(value) for name, value in self.estimator.update(self.state, draws).items()
         }
-        for name, value in metrics.items():
+        update = self.counters["updates"] + 1
+        for name, value in {**measured, **metrics}.items():
             if not np.isfinite(value):
-                raise NonFiniteTrainingError(
-                    f"update {self.counters['updates'] + 1}: {name} became {value}"
-                )
+                raise NonFiniteTrainingError(f"update {update}: {name} became {value}")
+        self._check_finite(update)
         self.counters["updates"] += 1
         elapsed = time.perf_counter() - started
         return {
@@ -163,18 +189,58 @@ class Learner:
             "updates_per_second": 1.0 / max(elapsed, 1e-9),
         }
 
+    def _check_finite(self, update: int) -> None:
+        """Raise when a parameter or optimiser state holds NaN or infinity (one norm each)."""
+        tensors = {
+            "policy.theta": self.state.theta,
+            "skill_side.log_side": self.state.log_side,
+            **{
+                f"reward.{name}.{index}.{part}": tensor
+                for name, layers in self.state.nets.items()
+                for index, layer in enumerate(layers)
+                for part, tensor in zip(("weight", "bias"), layer)
+            },
+        }
+        norms = torch.stack(torch._foreach_norm(list(tensors.values())))
+        if not bool(torch.all(torch.isfinite(norms))):
+            name = list(tensors)[int(torch.argmin(torch.isfinite(norms).int()))]
+            raise NonFiniteTrainingError(f"update {update}: {name} became NaN or infinite")
+        moments = self.estimator.moments()
+        if moments and not bool(torch.all(torch.isfinite(torch.stack(
+            torch._foreach_norm(moments)
+        )))):
+            for name, value in self.estimator.state_arrays(self.state).items():
+                if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
+                    raise NonFiniteTrainingError(
+                        f"update {update}: {name} became NaN or infinite"
+                    )
+
     def arrays(self) -> dict[str, np.ndarray]:
-        return self.state.to_arrays()
+        """The full state in the checkpoint layout: parameters, replay, optimisers, random state."""
+        return {
+            **self.state.to_arrays(),
+            **self.estimator.state_arrays(self.state),
+            RNG_KEY: resume.generator_to_array(self.generator),
+        }
 
 
-def train(config: Config, hooks: TrainingHooks) -> dict[str, Any]:
-    """Train until the update budget is spent or the hooks ask to stop."""
+def train(
+    config: Config, hooks: TrainingHooks, resume_from: ResumeState | None = None
+) -> dict[str, Any]:
+    """Train until the update budget is spent or the hooks ask to stop; from a checkpoint if
+    ``resume_from`` is given."""
     learner = Learner(config)
+    if resume_from is not None:
+        note = learner.restore(resume_from.arrays, resume_from.counters)
+        if note is not None:
+            warnings.warn(f"resuming from {note}", RuntimeWarning, stacklevel=2)
     log = config.logging
     started = time.perf_counter()
+    seconds_before = learner.counters["train_seconds"]
+    checkpointed = learner.counters["updates"] if resume_from is not None else None
     while learner.counters["updates"] < config.budget.updates:
         metrics = learner.step()
-        learner.counters["train_seconds"] = time.perf_counter() - started
+        learner.counters["train_seconds"] = seconds_before + time.perf_counter() - started
         done = learner.counters["updates"]
         record: dict[str, Any] = {}
         if done % log.quick_eval_every == 0:
@@ -183,7 +249,9 @@ def train(config: Config, hooks: TrainingHooks) -> dict[str, Any]:
             hooks.record({**learner.counters, "n_theta": learner.n_theta, **metrics, **record})
         if done % log.checkpoint_every == 0:
             hooks.checkpoint(learner.arrays(), dict(learner.counters))
+            checkpointed = done
         if hooks.should_stop():
             break
-    hooks.checkpoint(learner.arrays(), dict(learner.counters))
+    if checkpointed != learner.counters["updates"]:
+        hooks.checkpoint(learner.arrays(), dict(learner.counters))
     return dict(learner.counters)

@@ -8,8 +8,10 @@ uses), so eager steps stay one kernel per op for all tensors. Every op is elemen
 parameter-specific copies stay independent (no norm or statistic across tensors or copies).
 
 The state is ``(count, mu, nu)``: the number of steps taken (float32 scalar tensor) and Adam's
-first and second moments (empty lists for SGD). A :class:`Schedule` gives the step size at a
-count, as optax evaluates its schedules at the count before the step.
+first and second moments (empty lists for SGD). Parameters and moments are always lists (never
+tuples), so a compiled step sees the same input types at every call and compiles once. A
+:class:`Schedule` gives the step size at a count, as optax evaluates its schedules at the count
+before the step.
 """
 
 from __future__ import annotations
@@ -53,17 +55,39 @@ def step(
     grads: list[torch.Tensor],
     state: AdamState,
     schedule: Schedule,
+    foreach: bool = True,
 ) -> tuple[list[torch.Tensor], AdamState]:
-    """One descent step of ``rule`` (``adam`` or ``sgd``) along ``grads``."""
+    """One descent step of ``rule`` (``adam`` or ``sgd``) along ``grads``.
+
+    ``foreach=False`` uses per-tensor ops (``torch.func.vmap`` has no rules for ``_foreach``).
+    """
     count, mu, nu = state
     lr = schedule(count)
     grads = list(grads)
+    if not foreach:
+        return _step_per_tensor(rule, params, grads, state, lr)
     if rule == "sgd":
-        return torch._foreach_sub(params, torch._foreach_mul(grads, lr)), (count + 1, mu, nu)
-    mu = torch._foreach_add(torch._foreach_mul(mu, B1), grads, alpha=1.0 - B1)
-    nu = torch._foreach_addcmul(torch._foreach_mul(nu, B2), grads, grads, value=1.0 - B2)
+        params = list(torch._foreach_sub(params, torch._foreach_mul(grads, lr)))
+        return params, (count + 1, mu, nu)
+    mu = list(torch._foreach_add(torch._foreach_mul(mu, B1), grads, alpha=1.0 - B1))
+    nu = list(torch._foreach_addcmul(torch._foreach_mul(nu, B2), grads, grads, value=1.0 - B2))
     count = count + 1
     mu_hat = torch._foreach_div(mu, 1.0 - B1**count)
     nu_hat = torch._foreach_div(nu, 1.0 - B2**count)
     updates = torch._foreach_div(mu_hat, torch._foreach_add(torch._foreach_sqrt(nu_hat), EPS))
-    return torch._foreach_sub(params, torch._foreach_mul(updates, lr)), (count, mu, nu)
+    return list(torch._foreach_sub(params, torch._foreach_mul(updates, lr))), (count, mu, nu)
+
+
+def _step_per_tensor(rule, params, grads, state, lr):
+    count, mu, nu = state
+    if rule == "sgd":
+        return [p - lr * g for p, g in zip(params, grads)], (count + 1, mu, nu)
+    mu = [B1 * m + (1.0 - B1) * g for m, g in zip(mu, grads)]
+    nu = [B2 * v + (1.0 - B2) * g * g for v, g in zip(nu, grads)]
+    count = count + 1
+    correction1, correction2 = 1.0 - B1**count, 1.0 - B2**count
+    params = [
+        p - lr * (m / correction1) / (torch.sqrt(v / correction2) + EPS)
+        for p, m, v in zip(params, mu, nu)
+    ]
+    return params, (count, mu, nu)

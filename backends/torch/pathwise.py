@@ -58,9 +58,24 @@ class Pathwise:
         self.rounds = min(config.policy.steps_per_update, config.reward.inner_steps)
         self.every = max(1, config.reward.inner_steps // self.rounds)
         self.reward_functions = steps.RewardFunctions(problem, config, state)
-        rule = steps.SkillsetRule.from_config(config, "adam", self.rounds)
-        self.skillset_opts = rule.init(state.theta, state.log_side)
-        self.skillset_step = runtime.compiled(SkillsetStep(problem, rule))
+        self.rule = steps.SkillsetRule.from_config(config, "adam", self.rounds)
+        self.skillset_opts = self.rule.init(state.theta, state.log_side)
+        self.skillset_step = runtime.compiled(SkillsetStep(problem, self.rule))
+
+    def moments(self) -> list[torch.Tensor]:
+        """Every optimiser moment (for the learner's finite check)."""
+        return self.reward_functions.moments() + self.rule.moments(self.skillset_opts)
+
+    def state_arrays(self, state: State) -> dict:
+        """The optimisers' states as the checkpoint's ``state.*`` arrays."""
+        return self.reward_functions.state_arrays(state) | self.rule.state_arrays(
+            self.skillset_opts
+        )
+
+    def load_state_arrays(self, state: State, arrays: dict) -> None:
+        """Continue from the optimiser states in a checkpoint's ``state.*`` arrays."""
+        self.reward_functions.load_state_arrays(state, arrays)
+        self.skillset_opts = self.rule.load_state_arrays(arrays)
 
     def draw(self, generator: torch.Generator, state: State) -> dict[str, draw_lib.Draws]:
         """The random inputs of one update."""

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from backends import core
@@ -53,6 +54,7 @@ class CopyStep:
     rule: str
     schedule: optim.Schedule
     critic_lr: float
+    foreach: bool = True
 
     def __call__(self, params, kl_params, opt, kl_opt, kappa, direction, side_direction, theta,
                  log_side, replay_a, replay_s_n, obs_stats, draws):
@@ -96,7 +98,7 @@ class CopyStep:
         values = values.reshape(*lead, -1, pairs, batch).transpose(-3, -2)
         _, penalty = objective.kl_penalty(problem, values)
         rewards = core.reward(core.skill_entropy(problem.skill_dim, side_c), log_q_c, penalty)
-        params, opt = optim.step(self.rule, params, grads, opt, self.schedule)
+        params, opt = optim.step(self.rule, params, grads, opt, self.schedule, self.foreach)
 
         nets = networks.unflatten(params, self.depths)
         index = draws["kl_replay"]
@@ -110,7 +112,9 @@ class CopyStep:
             return torch.sum(loss_value)
 
         kl_grads = torch.func.grad(kl_loss)(kl_params)
-        kl_params, kl_opt = optim.step(self.rule, kl_params, kl_grads, kl_opt, self.schedule)
+        kl_params, kl_opt = optim.step(
+            self.rule, kl_params, kl_grads, kl_opt, self.schedule, self.foreach
+        )
 
         features = torch.stack([torch.ones_like(eps_all), eps_all, eps_all**2], -1)
         residual = torch.sum(features * kappa.unsqueeze(-2), -1) - rewards
@@ -155,18 +159,37 @@ class PerParameter:
         self.side_directions = torch.zeros(self.n_copies)
         self.side_directions[-1] = config.skill_side.noise
         self.kappa = torch.zeros(self.n_copies, 3)
-        self.copy_step = runtime.compiled(
-            CopyStep(
-                problem,
-                networks.depths(state.nets, networks.trainable_names(state.nets)),
-                len(state.nets["kl_critic"]),
-                pp.copy_optimizer,
-                optim.Schedule(pp.copy_lr),
-                pp.critic_lr,
-            )
+        self.copy_rule = CopyStep(
+            problem,
+            networks.depths(state.nets, networks.trainable_names(state.nets)),
+            len(state.nets["kl_critic"]),
+            pp.copy_optimizer,
+            optim.Schedule(pp.copy_lr),
+            pp.critic_lr,
         )
+        self.copy_step = runtime.compiled(self.copy_rule)
         self.pathwise_gradient = runtime.compiled(PathwiseGradient(problem))
         self.cand = torch.zeros(CANDIDATE_FEATURES)
+
+    def moments(self) -> list[torch.Tensor]:
+        """Every optimiser moment and the inner critics (for the learner's finite check)."""
+        return [
+            *self.reward_functions.moments(), *self.rule.moments(self.skillset_opts), self.kappa
+        ]
+
+    def state_arrays(self, state: State) -> dict:
+        """The optimisers' states and the inner critics as the checkpoint's ``state.*`` arrays."""
+        return {
+            **self.reward_functions.state_arrays(state),
+            **self.rule.state_arrays(self.skillset_opts),
+            "state.kappa": self.kappa.numpy().copy(),
+        }
+
+    def load_state_arrays(self, state: State, arrays: dict) -> None:
+        """Continue from the optimiser states and inner critics of a checkpoint."""
+        self.reward_functions.load_state_arrays(state, arrays)
+        self.skillset_opts = self.rule.load_state_arrays(arrays)
+        self.kappa = torch.tensor(np.asarray(arrays["state.kappa"], dtype=np.float32))
 
     def draw(self, generator: torch.Generator, state: State) -> dict[str, draw_lib.Draws]:
         """The random inputs of one update."""

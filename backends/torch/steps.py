@@ -22,7 +22,7 @@ import torch
 
 from backends import core
 from backends.torch import draws as draw_lib
-from backends.torch import networks, objective, optim, runtime
+from backends.torch import networks, objective, optim, resume, runtime
 from backends.torch.objective import Problem
 from backends.torch.state import State
 from opeb_cli.config import Config
@@ -106,6 +106,34 @@ class RewardFunctions:
         self.opt = optim.init(networks.flatten(state.nets, self.names))
         self.kl_opt = optim.init(networks.flatten(state.nets, ("kl_critic",)))
 
+    def _slots(self, state: State) -> list[tuple[str, str, list[str]]]:
+        """(attribute, checkpoint prefix, moment names) of the two Adam states."""
+        kl_names = resume.layer_names(len(state.nets["kl_critic"]))
+        return [
+            ("opt", "reward_opt.networks", resume.parameter_names(state.nets, self.names)),
+            ("kl_opt", "reward_opt.kl_critic", kl_names),
+        ]
+
+    def moments(self) -> list[torch.Tensor]:
+        """Every Adam moment tensor (for the finite check)."""
+        return [*self.opt[1], *self.opt[2], *self.kl_opt[1], *self.kl_opt[2]]
+
+    def state_arrays(self, state: State) -> dict:
+        """The Adam states as ``state.reward_opt.*`` arrays."""
+        arrays = {}
+        for attribute, prefix, names in self._slots(state):
+            arrays |= resume.optimiser_to_arrays(
+                prefix, getattr(self, attribute), "adam", names, schedule=False
+            )
+        return arrays
+
+    def load_state_arrays(self, state: State, arrays: dict) -> None:
+        for attribute, prefix, names in self._slots(state):
+            setattr(
+                self, attribute,
+                resume.optimiser_from_arrays(arrays, prefix, "adam", names, schedule=False),
+            )
+
     def step(self, state: State, draws: draw_lib.Draws) -> Metrics:
         """One step of the shared networks in ``state`` (replaced by their new values)."""
         params, kl_params, self.opt, self.kl_opt, metrics = self.step_fn(
@@ -158,6 +186,23 @@ class SkillsetRule:
 
     def init(self, theta: torch.Tensor, log_side: torch.Tensor) -> tuple:
         return optim.init([theta], self.rule), optim.init([log_side])
+
+    @staticmethod
+    def moments(opts: tuple) -> list[torch.Tensor]:
+        """Every moment tensor of the two optimisers (for the finite check)."""
+        return [tensor for opt in opts for tensor in (*opt[1], *opt[2])]
+
+    def state_arrays(self, opts: tuple) -> dict:
+        """The two optimisers' states as ``state.policy_opt.*`` and ``state.side_opt.*``."""
+        return resume.optimiser_to_arrays(
+            "policy_opt", opts[0], self.rule, [""], schedule=True
+        ) | resume.optimiser_to_arrays("side_opt", opts[1], "adam", [""], schedule=True)
+
+    def load_state_arrays(self, arrays: dict) -> tuple:
+        return (
+            resume.optimiser_from_arrays(arrays, "policy_opt", self.rule, [""], schedule=True),
+            resume.optimiser_from_arrays(arrays, "side_opt", "adam", [""], schedule=True),
+        )
 
     def descend(self, theta, log_side, g_theta, g_side, opts):
         """One step along the loss gradients ``g_theta``, ``g_side``; returns the new values."""
