@@ -25,7 +25,7 @@ import environments
 import presets
 from backends.core import count_parameters
 from opeb_cli.checkpoint import Checkpoint, CheckpointError, load_checkpoint
-from opeb_cli.config import policy_sizes
+from opeb_cli.config import policy_sizes_of
 from opeb_cli.resolve import ConfigError, describe_validation_error, resolve_config
 from opeb_cli.skillset import Skillset
 from opeb_cli.training import (
@@ -246,7 +246,7 @@ def presets_list() -> None:
     for name in presets.names():
         config = resolve_config(None, name, None, [], None, None)
         env = environments.get_environment(config.env)
-        n_theta = count_parameters(policy_sizes(config, env.obs_dim, env.skill_dim, env.action_dim))
+        n_theta = count_parameters(policy_sizes_of(config, env))
         budget = f"{config.budget.updates} updates"
         if config.budget.seconds is not None:
             budget += f" / {config.budget.seconds:g} s"
