@@ -13,10 +13,11 @@ update by update, so both see the same load from other processes, and the median
 jitted update with its key, the torch draws and update), from the same state.
 
 ``--time-to-nats`` trains the ``four-rooms`` preset (pathwise) once per backend, one after the
-other, for ``--updates`` updates (default 500: the default run passes 5.5 nats long before its
-2,000), with a quick independent evaluation every ``--quick-every`` updates, and prints when each
-first reached the target (``train_seconds`` of the run: compilation and the quick evaluations,
-each with its backend's posterior fit, included).
+other, stopped by a time budget of ``--seconds`` (default 300; the default run passes 5.5 nats
+long before its 2,000 updates, whose step-size schedule is kept), with a quick independent
+evaluation every ``--quick-every`` updates, and prints when each first reached the target
+(``train_seconds`` of the run: compilation and the quick evaluations, each with its backend's
+posterior fit, included).
 
 Torch runs with ``OPEB_TORCH_THREADS`` intra-op threads (default 1) and compiled steps
 (``OPEB_TORCH_COMPILE``, default on); JAX with its defaults. Not a test: minutes, not seconds.
@@ -186,7 +187,7 @@ def vmap_against_batched(hidden: int, repeats: int) -> dict:
     return {name: value["median"] for name, value in timed.items()} | {"ratio": ratio}
 
 
-def time_to_nats(target: float, quick_every: int, updates: int) -> dict:
+def time_to_nats(target: float, quick_every: int, seconds: float) -> dict:
     """Train the four-rooms preset with each backend; when did quick nats first reach target?"""
     out = {}
     for backend in ("jax", "torch"):
@@ -194,7 +195,7 @@ def time_to_nats(target: float, quick_every: int, updates: int) -> dict:
         command = [sys.executable, "-m", "opeb_cli", "train", "--env", "four-rooms",
                    "--backend", backend, "--out", str(run),
                    "--set", f"logging.quick_eval_every={quick_every}",
-                   "--set", f"budget.updates={updates}"]
+                   "--set", f"budget.seconds={seconds:g}"]
         started = time.perf_counter()
         subprocess.run(command, check=True, cwd=REPO, stdout=subprocess.DEVNULL)
         wall = time.perf_counter() - started
@@ -204,8 +205,8 @@ def time_to_nats(target: float, quick_every: int, updates: int) -> dict:
         reached = next(((s, u, n) for s, u, n in quick if n >= target), None)
         out[backend] = {"run": str(run), "wall": wall, "quick": quick, "reached": reached}
         if reached:
-            seconds, update, nats = reached
-            summary = f"reached {nats:.2f} nats at {seconds:.0f} s (update {update})"
+            at, update, nats = reached
+            summary = f"reached {nats:.2f} nats at {at:.0f} s (update {update})"
         else:
             summary = f"did not reach {target:.1f} nats"
         if quick:
@@ -222,9 +223,9 @@ def main() -> None:
     parser.add_argument("--vmap", action="store_true", help="batched matmuls vs torch.func.vmap")
     parser.add_argument("--time-to-nats", type=float, default=None, metavar="NATS")
     parser.add_argument("--quick-every", type=int, default=50)
-    parser.add_argument("--updates", type=int, default=500,
-                        help="updates of each --time-to-nats run (the preset's step-size decay "
-                        "follows this budget)")
+    parser.add_argument("--seconds", type=float, default=300,
+                        help="time budget of each --time-to-nats run (the preset's 2,000-update "
+                        "schedule is kept)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
@@ -238,7 +239,7 @@ def main() -> None:
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
     results: dict = {}
     if args.time_to_nats is not None:
-        results["time_to_nats"] = time_to_nats(args.time_to_nats, args.quick_every, args.updates)
+        results["time_to_nats"] = time_to_nats(args.time_to_nats, args.quick_every, args.seconds)
     else:
         if args.vmap:
             results["vmap"] = vmap_against_batched(32, args.repeats)

@@ -1,8 +1,9 @@
-"""The torch backend: stacked ``(W, b)`` tensors, batched matmuls over the copies, ``torch.optim``.
+"""The torch backend: pure steps (``torch.func`` gradients, optax-rule optimisers), compiled whole.
 
 The same learner as ``backends/jax/`` over the same shared core (:mod:`backends.core`): both
-estimators, the same config, metrics and checkpoint layout. Importing this package imports torch,
-so :func:`backends.get_backend` can say when it is missing.
+estimators (the parameter-specific copies as batched matmuls over stacked weights), the same
+config, metrics and checkpoint layout. Importing this package imports torch, so
+:func:`backends.get_backend` can say when it is missing.
 """
 
 from __future__ import annotations

@@ -15,6 +15,7 @@ does. The first call of each step compiles it (tens of seconds, cached on disk b
 
 from __future__ import annotations
 
+import inspect
 import os
 import warnings
 from collections.abc import Callable
@@ -62,7 +63,7 @@ def compiled(fn: Callable[..., Any]) -> Callable[..., Any]:
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
     # A callable object compiles through its bound ``__call__``: each step class then has its
     # own code object, hence its own cache of compiled graphs (guarded on the object's fields).
-    target = fn.__call__ if not isinstance(fn, type(compiled)) else fn
+    target = fn if inspect.isfunction(fn) else fn.__call__
     # cpp_wrapper: the generated code calls its kernels from C++, not Python (measured: 6% off
     # the default four-rooms update, whose steps are small).
     compiled_fn = torch.compile(target, dynamic=False, options={"cpp_wrapper": True})
