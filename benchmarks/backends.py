@@ -9,8 +9,9 @@ Per-update mode: for policy hidden widths giving ``|theta|`` of about 200, 500, 
 (the ``four-rooms-per-parameter`` preset otherwise), one per-parameter update of ``|theta| + 1``
 copies is timed for each backend after a warm-up (compilation) update; the backends alternate
 update by update, so both see the same load from other processes, and the median of
-``--repeats`` updates is reported with the torch/JAX ratio. Only phase 2 is timed (the JAX
-jitted update with its key, the torch draws and update), from the same state.
+``--repeats`` updates is reported with the torch/JAX ratio. Only phase 2 is timed, from a
+learner after two interaction phases: JAX's jitted update (from that state each time, a fresh
+key), torch's draws and update (continuing the learner).
 
 ``--time-to-nats`` trains the ``four-rooms`` preset (pathwise) once per backend, one after the
 other, stopped by a time budget of ``--seconds`` (default 300; the default run passes 5.5 nats
