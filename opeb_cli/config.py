@@ -122,6 +122,89 @@ class PerParameterConfig(_Section):
     )
 
 
+class VicConfig(_Section):
+    """Variational Intrinsic Control (Gregor et al. 2016), open-loop: skills from the fixed cube."""
+
+    exploration_noise: float = Field(
+        0.3,
+        gt=0,
+        description="Std of the Gaussian noise on the policy's pre-squash output (the "
+        "policy-gradient exploration); evaluation runs the greedy action.",
+    )
+    skills_per_update: int = Field(
+        128, ge=1, description="Skills per update, each executed twice (antithetic noise)."
+    )
+    posterior_steps: int = Field(
+        20, ge=1, description="Adam steps of q(z | s_n) per update on that update's rollouts."
+    )
+    posterior_hidden: list[int] = Field(
+        [64, 64], description="Hidden widths of the posterior's two halves (s_n to latent, on)."
+    )
+    posterior_lr: float = Field(1e-3, gt=0, description="Adam step size of the posterior.")
+
+
+class GcrlConfig(_Section):
+    """Goal-conditioned RL: variational GCRL (Choi et al. 2021), RIG (Nair et al. 2018) on images.
+
+    The skill is the goal; the reward of reaching ``s_n`` is a fixed posterior's log-density.
+    """
+
+    goal_side: float = Field(
+        2.0,
+        gt=0,
+        description="Side of the fixed goal cube [-side/2, side/2]^d: the skill z is the goal "
+        "(a state on low-dimensional tasks, a VAE latent on image tasks).",
+    )
+    goal_std: float = Field(
+        0.1,
+        gt=0,
+        description="Std of the fixed posterior q(z | s_n) = N(z; goal of s_n, std^2): the "
+        "reward is its log-density.",
+    )
+    exploration_noise: float = Field(
+        0.3, gt=0, description="Std of the Gaussian noise on the policy's pre-squash output."
+    )
+    skills_per_update: int = Field(
+        128, ge=1, description="Goals per update, each executed twice (antithetic noise)."
+    )
+    vae_steps: int = Field(
+        20, ge=1, description="Adam steps of the VAE per update (image tasks; RIG)."
+    )
+    vae_hidden: list[int] = Field([64, 64], description="Hidden widths of the VAE's networks.")
+    vae_lr: float = Field(1e-3, gt=0, description="Adam step size of the VAE.")
+    vae_beta: float = Field(1.0, gt=0, description="Weight of the VAE's KL term.")
+
+
+class EbConfig(_Section):
+    """Empowerment Bandits: parameter-specific candidates, each scored by its own fitted I^V."""
+
+    noise: float = Field(
+        0.05, gt=0, description="Std of the perturbation of one parameter in a candidate."
+    )
+    skills_per_candidate: int = Field(
+        32, ge=2, description="Skills each candidate executes from s0 (every one is counted)."
+    )
+    shared_skills: int = Field(
+        256,
+        ge=2,
+        description="Skills of the greedy skillset executed per update to fit the "
+        "shared posterior every candidate's posterior starts from.",
+    )
+    shared_steps: int = Field(
+        20, ge=1, description="Adam steps of the shared posterior per update."
+    )
+    candidate_steps: int = Field(
+        5, ge=0, description="Adam steps that fit each candidate's own posterior to its rollouts."
+    )
+    posterior_hidden: list[int] = Field(
+        [32, 32], description="Hidden widths of the posterior's two halves."
+    )
+    posterior_lr: float = Field(1e-3, gt=0, description="Adam step size of every posterior fit.")
+    critic_lr: float = Field(
+        0.05, gt=0, description="SGD step size of each inner critic Q_kappa_i(eps)."
+    )
+
+
 class LoggingConfig(_Section):
     log_every: int = Field(10, ge=1, description="Updates between log lines and metric records.")
     quick_eval_every: int = Field(
@@ -143,7 +226,10 @@ class Config(_Section):
     description: str = Field("", description="One line shown by `opeb presets list`.")
     env: str = Field("four-rooms", description="Environment name (`opeb envs list`).")
     backend: Literal["jax", "torch"] = Field("jax", description="Array framework that trains.")
-    algo: Literal["opeb"] = Field("opeb", description="Learning algorithm.")
+    algo: Literal["opeb", "eb", "vic", "gcrl"] = Field(
+        "opeb",
+        description="Learning algorithm: opeb, or a baseline (eb, vic, gcrl; JAX backend only).",
+    )
     estimator: Literal["pathwise", "per-parameter"] = Field(
         "pathwise", description="How the skillset's gradient is estimated (see algorithm.md)."
     )
@@ -156,6 +242,9 @@ class Config(_Section):
     skill_side: SkillSideConfig = SkillSideConfig()
     reward: RewardConfig = RewardConfig()
     per_parameter: PerParameterConfig = PerParameterConfig()
+    eb: EbConfig = EbConfig()
+    vic: VicConfig = VicConfig()
+    gcrl: GcrlConfig = GcrlConfig()
     logging: LoggingConfig = LoggingConfig()
 
 
