@@ -20,7 +20,7 @@ from typing import Any
 from array_api_compat import array_namespace
 
 from environments.base import Environment, NoiseSpec
-from environments.carry import carried
+from environments.carry import pick_and_place_path
 from environments.four_rooms import NOISE_SCALE, ROOM_CENTRES, STEP_BOUND, WALL
 
 N_STEPS = 5
@@ -34,18 +34,13 @@ HIGH = (STEP_BOUND, STEP_BOUND, 1.0)
 def rollout(a: Any, noise: dict[str, Any]) -> tuple[Any, Any]:
     """Observations ``[batch, 5, 4]`` and offsets ``(o_a, o_b)`` ``[batch, 5, 4]`` per step."""
     xp = array_namespace(a)
-    batch = a.shape[0]
-    u = xp.reshape(a, (batch, N_STEPS, 3))
-    u = xp.clip(u, xp.asarray(LOW, dtype=u.dtype), xp.asarray(HIGH, dtype=u.dtype))
-    xi = xp.astype(noise["xi"], u.dtype)
-    centres = xp.asarray(ROOM_CENTRES, dtype=u.dtype)
-    agent = xp.zeros((batch, 2), dtype=u.dtype) + xp.asarray(AGENT_START, dtype=u.dtype)
-    obj = xp.zeros((batch, 2), dtype=u.dtype) + xp.asarray(OBJECT_START, dtype=u.dtype)
+    path = pick_and_place_path(
+        a, noise["xi"], low=LOW, high=HIGH, agent_start=AGENT_START, object_start=OBJECT_START,
+        noise_scale=NOISE_SCALE, bound=WALL, reach=REACH,
+    )
+    centres = xp.asarray(ROOM_CENTRES, dtype=path[0][0].dtype)
     observations, truths = [], []
-    for t in range(N_STEPS):
-        agent_next = xp.clip(agent + u[:, t, :2] + NOISE_SCALE * xi[:, t, :], -WALL, WALL)
-        obj = carried(agent, agent_next, obj, u[:, t, 2], REACH, -WALL, WALL)
-        agent = agent_next
+    for t, (agent, obj) in enumerate(path):
         room = xp.take(centres, xp.astype(noise["room"][:, t], xp.int32), axis=0)
         observations.append(xp.concat([room + agent, room + obj], axis=-1))
         truths.append(xp.concat([agent, obj], axis=-1))

@@ -18,7 +18,7 @@ from array_api_compat import array_namespace
 
 from environments import qr_code
 from environments.base import Environment, NoiseSpec
-from environments.carry import carried
+from environments.carry import pick_and_place_path
 from environments.qr_nav import ARENA, NOISE_SCALE, STEP_BOUND
 
 N_STEPS = 5
@@ -37,20 +37,13 @@ def render(bg: Any, agent: Any, obj: Any) -> Any:
 def rollout(a: Any, noise: dict[str, Any]) -> tuple[Any, Any]:
     """Images ``[batch, 5, 507]`` and ``(p, q)`` ``[batch, 5, 4]`` after each primitive step."""
     xp = array_namespace(a)
-    batch = a.shape[0]
-    u = xp.reshape(a, (batch, N_STEPS, 3))
-    u = xp.clip(u, xp.asarray(LOW, dtype=u.dtype), xp.asarray(HIGH, dtype=u.dtype))
-    xi = xp.astype(noise["xi"], u.dtype)
-    bg = qr_code.background(noise, u.dtype)
-    agent = xp.zeros((batch, 2), dtype=u.dtype) + xp.asarray(AGENT_START, dtype=u.dtype)
-    obj = xp.zeros((batch, 2), dtype=u.dtype) + xp.asarray(OBJECT_START, dtype=u.dtype)
-    images, truths = [], []
-    for t in range(N_STEPS):
-        agent_next = xp.clip(agent + u[:, t, :2] + NOISE_SCALE * xi[:, t, :], -ARENA, ARENA)
-        obj = carried(agent, agent_next, obj, u[:, t, 2], REACH, -ARENA, ARENA)
-        agent = agent_next
-        images.append(render(bg, agent, obj))
-        truths.append(xp.concat([agent, obj], axis=-1))
+    path = pick_and_place_path(
+        a, noise["xi"], low=LOW, high=HIGH, agent_start=AGENT_START, object_start=OBJECT_START,
+        noise_scale=NOISE_SCALE, bound=ARENA, reach=REACH,
+    )
+    bg = qr_code.background(noise, path[0][0].dtype)
+    images = [render(bg, agent, obj) for agent, obj in path]
+    truths = [xp.concat([agent, obj], axis=-1) for agent, obj in path]
     return xp.stack(images, axis=1), xp.stack(truths, axis=1)
 
 
