@@ -5,6 +5,10 @@ An :class:`Environment` bundles the sizes, bounds and start state of a task with
 its inputs), so one definition runs on NumPy, JAX and torch arrays, under ``jax.jit`` too.
 Randomness is never drawn inside: :meth:`Environment.sample_noise` draws it with the caller's
 NumPy generator, and backends may draw the same shapes with their own generators.
+
+An environment that wraps an outside simulator (the Gymnasium adapter) sets ``host_only``: its
+``rollout`` takes any array type but runs on the host with NumPy, so backends call it outside
+``jit``; it still returns arrays of its input's kind, and its noise still decides its ``s_n``.
 """
 
 from __future__ import annotations
@@ -53,6 +57,9 @@ class Environment:
     image_shape: tuple[int, int, int] | None = None  # (rows, cols, channels) of an image s_n
     truth_half_width: float | None = None  # every truth coordinate lies in [-w, w] (figures)
     truth_parts: tuple[str, ...] = ()  # names of the truth's (x, y) pairs: ("agent", "object")
+    # per-coordinate bounds (low, high) of the truth, for figures of unequal axes (a Box space's)
+    truth_bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    host_only: bool = False  # rollout runs on the host (NumPy), never under jit
 
     @property
     def primitive_dim(self) -> int:
