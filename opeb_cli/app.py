@@ -24,6 +24,7 @@ import backends
 import environments
 import presets
 from backends.core import count_parameters
+from opeb_cli.algos import check_backend
 from opeb_cli.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from opeb_cli.config import policy_sizes_of
 from opeb_cli.resolve import ConfigError, describe_validation_error, resolve_config
@@ -84,6 +85,10 @@ app.add_typer(viz_app, name="viz")
 def train(
     env: Annotated[str | None, typer.Option(help="Environment (opeb envs list).")] = None,
     backend: Annotated[str | None, typer.Option(help="jax or torch.")] = None,
+    algo: Annotated[
+        str | None,
+        typer.Option(help="opeb (default), or a baseline: eb, vic, gcrl (JAX backend only)."),
+    ] = None,
     preset: Annotated[
         str | None, typer.Option(help="Preset (opeb presets list); default: the env's own.")
     ] = None,
@@ -110,6 +115,8 @@ def train(
 
     Ctrl-C writes the checkpoint, prints where, and exits with code 130.
 
+    --algo eb|vic|gcrl trains one of the paper's baselines instead of OPEB (JAX backend only).
+
     --resume continues a run exactly, in its own folder, with its own config and random state.
 
     With --resume only budget.*, logging.* and the backend may change (--set budget.updates=N
@@ -134,10 +141,17 @@ def train(
             config_file=config_file,
             out=out,
         )
+        if algo is not None and algo != plan.config.algo:
+            raise ConfigError(
+                f"--algo {algo}: the run was trained with --algo {plan.config.algo}, and a "
+                "resumed run keeps its algorithm"
+            )
+        check_backend(plan.config)
         learner = backends.get_backend(plan.config.backend)
         run_training(plan.config, learner, plan.run_dir, Console(), resume=plan)
         return
-    config = resolve_config(env, preset, config_file, sets or [], seed, backend)
+    config = resolve_config(env, preset, config_file, sets or [], seed, backend, algo)
+    check_backend(config)
     learner = backends.get_backend(config.backend)
     run_training(config, learner, out if out is not None else default_run_dir(config), Console())
 
@@ -171,6 +185,7 @@ def evaluate(
         "primitive_steps": counters.get("primitive_steps"),
         "train_seconds": counters.get("train_seconds"),
         "backend": ckpt.meta.get("backend"),
+        "algo": ckpt.meta.get("algo", "opeb"),
         "eval_backend": backend,
         "devices": counters.get("devices"),
         "env": skillset.env.name,

@@ -1,5 +1,7 @@
 """Config resolution: defaults < preset < ``--config`` file < ``--set`` overrides < explicit flags.
 
+The explicit flags are ``--env``, ``--seed``, ``--backend`` and ``--algo``.
+
 Every problem (unknown key, wrong type, out-of-range value, unknown preset or environment,
 unreadable file) becomes a :class:`ConfigError` whose message is one line naming the key path,
 the problem and, where there is a closed set, the valid choices.
@@ -84,6 +86,7 @@ def resolve_config(
     sets: list[str],
     seed: int | None,
     backend: str | None,
+    algo: str | None = None,
 ) -> Config:
     """Build and validate the training config from every layer of user input.
 
@@ -100,7 +103,7 @@ def resolve_config(
         raise ConfigError(str(error)) from None
     flags = {
         key: value
-        for key, value in (("env", env), ("seed", seed), ("backend", backend))
+        for key, value in (("env", env), ("seed", seed), ("backend", backend), ("algo", algo))
         if value is not None
     }
     merged: dict[str, Any] = {}

@@ -10,6 +10,9 @@ JAX nor torch. Array names follow the checkpoint layout written by the backends:
   (``q_phi``, input: ``z_n``, output: the normalised skill ``u = z / l``); each ends in a
   Gaussian head (mean, log std). A first layer with more input rows than the input takes the
   shared networks' candidate features, which are zero outside the per-parameter copies.
+
+A baseline's checkpoint (``--algo eb|vic|gcrl``) may lack some of these networks; decoding
+through a missing one gives NaN skills, which the figures leave out.
 """
 
 from __future__ import annotations
@@ -123,11 +126,24 @@ class Skillset:
             mean, log_std = core.gaussian_head(out)
         return mean + np.exp(log_std) * rng.standard_normal(mean.shape).astype(np.float32)
 
+    def has_network(self, name: str) -> bool:
+        """Whether the checkpoint holds ``reward.<name>`` (a baseline may lack some decoders)."""
+        return f"reward.{name}.0.weight" in self.arrays
+
+    def _undecodable(self, n: int) -> np.ndarray:
+        """NaN skills: what a decoder the checkpoint lacks gives (figures draw nothing there)."""
+        return np.full((n, self.env.skill_dim), np.nan, dtype=np.float32)
+
     def _decode(self, z_n: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return self._sample_gaussian("reward.posterior", z_n, rng) * self.side
 
     def decode_states(self, s_n: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Skills sampled from ``q_phi(z | z_n)``, ``z_n ~ p_alpha(z_n | s_n)``."""
+        """Skills sampled from ``q_phi(z | z_n)``, ``z_n ~ p_alpha(z_n | s_n)``.
+
+        NaN where the checkpoint has no abstraction and posterior (the GCRL baseline).
+        """
+        if not (self.has_network("abstraction") and self.has_network("posterior")):
+            return self._undecodable(len(s_n))
         mean, std = self.arrays["reward.obs_mean"], self.arrays["reward.obs_std"]
         x = (s_n - mean) / std
         if self.env.image_shape is not None:
@@ -137,7 +153,12 @@ class Skillset:
         return self._decode(z_n, rng)
 
     def decode_actions(self, a: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Skills sampled from ``q_phi(z | z_n)``, ``z_n ~ p_eta(z_n | a)``."""
+        """Skills sampled from ``q_phi(z | z_n)``, ``z_n ~ p_eta(z_n | a)``.
+
+        NaN where the checkpoint has no latent model or posterior (the baselines have none).
+        """
+        if not (self.has_network("latent_model") and self.has_network("posterior")):
+            return self._undecodable(len(a))
         low, high = self.env.action_low, self.env.action_high
         a_scaled = (a - 0.5 * (high + low)) / (0.5 * (high - low))
         z_n = self._sample_gaussian("reward.latent_model", a_scaled, rng, latent=True)

@@ -66,8 +66,12 @@ def runs_root() -> Path:
 
 
 def default_run_dir(config: Config) -> Path:
-    """``<runs root>/<env>-<estimator>-<YYYYmmdd-HHMMSS>``, suffixed if that name is taken."""
-    stem = f"{config.env}-{config.estimator}-{datetime.now():%Y%m%d-%H%M%S}"
+    """``<runs root>/<env>-<estimator>-<YYYYmmdd-HHMMSS>``, suffixed if that name is taken.
+
+    A baseline's run is named after its algorithm instead: ``<env>-<algo>-<time>``.
+    """
+    method = config.estimator if config.algo == "opeb" else config.algo
+    stem = f"{config.env}-{method}-{datetime.now():%Y%m%d-%H%M%S}"
     path, index = runs_root() / stem, 2
     while path.exists():
         path, index = runs_root() / f"{stem}-{index}", index + 1
@@ -238,7 +242,8 @@ def run_training(
     budget = f"{config.budget.updates} updates"
     if config.budget.seconds is not None:
         budget += f" or {config.budget.seconds:g} s"
-    what = f"{config.env} with {config.backend} ({config.estimator}, {budget})"
+    method = config.estimator if config.algo == "opeb" else config.algo
+    what = f"{config.env} with {config.backend} ({method}, {budget})"
     if resume is None:
         check_run_dir(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -17,6 +17,10 @@ class JaxBackend:
     def train(
         self, config: Config, hooks: Any, resume: ResumeState | None = None
     ) -> dict[str, Any]:
+        if config.algo != "opeb":
+            from backends.jax.baselines import train as train_baseline
+
+            return train_baseline(config, hooks, resume)
         return _train(config, hooks, resume)
 
 
