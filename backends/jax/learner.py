@@ -23,6 +23,7 @@ from backends.core import count_parameters
 from backends.jax import networks, objective, pathwise, replay
 from backends.jax import state as state_io
 from backends.jax.networks import CANDIDATE_FEATURES
+from backends.loop import restore_counters, run_loop
 from backends.protocol import ResumeState, TrainingHooks
 from environments import Environment, NonFiniteActionError, get_environment
 from opeb_cli.checkpoint import RNG_KEY, CheckpointError
@@ -117,16 +118,7 @@ class Learner:
                 "evaluated but not resumed"
             )
         self.key = jnp.asarray(key)
-        for name, kind in (
-            ("updates", int),
-            ("skills_executed", int),
-            ("primitive_steps", int),
-            ("train_seconds", float),
-        ):
-            value = counters.get(name)
-            if not isinstance(value, int | float) or isinstance(value, bool):
-                raise CheckpointError(f"the checkpoint's counters lack {name!r}")
-            self.counters[name] = kind(value)
+        restore_counters(self.counters, counters)
 
     def _next_key(self) -> jax.Array:
         self.key, key = jax.random.split(self.key)
@@ -239,32 +231,4 @@ def train(
     learner = Learner(config)
     if resume is not None:
         learner.restore(resume.arrays, resume.counters)
-    log = config.logging
-    started = time.perf_counter()
-    seconds_before = learner.counters["train_seconds"]
-    checkpointed = learner.counters["updates"] if resume is not None else None
-    while learner.counters["updates"] < config.budget.updates:
-        metrics = learner.step()
-        learner.counters["train_seconds"] = seconds_before + time.perf_counter() - started
-        done = learner.counters["updates"]
-        record: dict[str, Any] = {}
-        if done % log.quick_eval_every == 0:
-            quick = hooks.quick_eval(learner.arrays())
-            record.update(quick)
-        if done % log.log_every == 0 or record or done == config.budget.updates:
-            hooks.record(
-                {
-                    **learner.counters,
-                    "n_theta": learner.n_theta,
-                    **metrics,
-                    **record,
-                }
-            )
-        if done % log.checkpoint_every == 0:
-            hooks.checkpoint(learner.arrays(), dict(learner.counters))
-            checkpointed = done
-        if hooks.should_stop():
-            break
-    if checkpointed != learner.counters["updates"]:
-        hooks.checkpoint(learner.arrays(), dict(learner.counters))
-    return dict(learner.counters)
+    return run_loop(learner, config, hooks, resumed=resume is not None)

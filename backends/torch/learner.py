@@ -20,13 +20,14 @@ import numpy as np
 import torch
 
 from backends.core import count_parameters
+from backends.loop import restore_counters, run_loop
 from backends.protocol import ResumeState, TrainingHooks
 from backends.torch import objective, resume, runtime
 from backends.torch.networks import CANDIDATE_FEATURES
 from backends.torch.pathwise import Pathwise
 from backends.torch.state import State, initial_state
 from environments import Environment, NonFiniteActionError, get_environment
-from opeb_cli.checkpoint import RNG_KEY, CheckpointError
+from opeb_cli.checkpoint import RNG_KEY
 from opeb_cli.config import (
     Config,
     policy_sizes_of,
@@ -113,16 +114,7 @@ class Learner:
         self.state = State.from_arrays(arrays)
         self.estimator.load_state_arrays(self.state, arrays)
         note = resume.restore_generator(self.generator, arrays.get(RNG_KEY))
-        for name, kind in (
-            ("updates", int),
-            ("skills_executed", int),
-            ("primitive_steps", int),
-            ("train_seconds", float),
-        ):
-            value = counters.get(name)
-            if not isinstance(value, int | float) or isinstance(value, bool):
-                raise CheckpointError(f"the checkpoint's counters lack {name!r}")
-            self.counters[name] = kind(value)
+        restore_counters(self.counters, counters)
         return note
 
     def interact(self) -> dict[str, float]:
@@ -234,24 +226,4 @@ def train(
         note = learner.restore(resume_from.arrays, resume_from.counters)
         if note is not None:
             warnings.warn(f"resuming from {note}", RuntimeWarning, stacklevel=2)
-    log = config.logging
-    started = time.perf_counter()
-    seconds_before = learner.counters["train_seconds"]
-    checkpointed = learner.counters["updates"] if resume_from is not None else None
-    while learner.counters["updates"] < config.budget.updates:
-        metrics = learner.step()
-        learner.counters["train_seconds"] = seconds_before + time.perf_counter() - started
-        done = learner.counters["updates"]
-        record: dict[str, Any] = {}
-        if done % log.quick_eval_every == 0:
-            record.update(hooks.quick_eval(learner.arrays()))
-        if done % log.log_every == 0 or record or done == config.budget.updates:
-            hooks.record({**learner.counters, "n_theta": learner.n_theta, **metrics, **record})
-        if done % log.checkpoint_every == 0:
-            hooks.checkpoint(learner.arrays(), dict(learner.counters))
-            checkpointed = done
-        if hooks.should_stop():
-            break
-    if checkpointed != learner.counters["updates"]:
-        hooks.checkpoint(learner.arrays(), dict(learner.counters))
-    return dict(learner.counters)
+    return run_loop(learner, config, hooks, resumed=resume_from is not None)

@@ -1,0 +1,84 @@
+"""The framework-neutral host loop shared by every backend: update, record, evaluate, checkpoint.
+
+A backend's learner does one interaction phase and one update per :meth:`LoopLearner.step` and
+hands out its full state as named NumPy arrays; :func:`run_loop` does the rest the same way for
+JAX and torch: the wall-clock counter, records every ``logging.log_every`` updates (and with a
+quick evaluation, and at the budget), checkpoints every ``logging.checkpoint_every`` updates and
+at the end, and stopping when the hooks ask. :func:`restore_counters` reads a checkpoint's
+counters back, checking their types.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Protocol
+
+import numpy as np
+
+from backends.protocol import TrainingHooks
+from opeb_cli.checkpoint import CheckpointError
+from opeb_cli.config import Config
+
+RESUMED_COUNTERS = (
+    ("updates", int),
+    ("skills_executed", int),
+    ("primitive_steps", int),
+    ("train_seconds", float),
+)
+
+
+class LoopLearner(Protocol):
+    """What :func:`run_loop` needs of a backend's learner."""
+
+    counters: dict[str, Any]
+
+    @property
+    def n_theta(self) -> int:
+        """The number of policy parameters (recorded with every metrics row)."""
+
+    def step(self) -> dict[str, float]:
+        """One interaction phase and one update; that update's metrics (counters advanced)."""
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The full state in the checkpoint layout."""
+
+
+def restore_counters(counters: dict[str, Any], saved: dict[str, Any]) -> None:
+    """Copy a checkpoint's ``updates``, ``skills_executed``, ``primitive_steps`` and
+    ``train_seconds`` into ``counters`` (raises ``CheckpointError`` when one is missing)."""
+    for name, kind in RESUMED_COUNTERS:
+        value = saved.get(name)
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise CheckpointError(f"the checkpoint's counters lack {name!r}")
+        counters[name] = kind(value)
+
+
+def run_loop(
+    learner: LoopLearner, config: Config, hooks: TrainingHooks, resumed: bool
+) -> dict[str, Any]:
+    """Train ``learner`` until the update budget is spent or the hooks ask to stop.
+
+    ``resumed``: the learner continues a checkpoint (its update count is already written, so
+    stopping at once writes nothing new). Returns the final counters.
+    """
+    log = config.logging
+    started = time.perf_counter()
+    seconds_before = learner.counters["train_seconds"]
+    checkpointed = learner.counters["updates"] if resumed else None
+    while learner.counters["updates"] < config.budget.updates:
+        metrics = learner.step()
+        learner.counters["train_seconds"] = seconds_before + time.perf_counter() - started
+        done = learner.counters["updates"]
+        record: dict[str, Any] = {}
+        if done % log.quick_eval_every == 0:
+            record.update(hooks.quick_eval(learner.arrays()))
+        if done % log.log_every == 0 or record or done == config.budget.updates:
+            hooks.record({**learner.counters, "n_theta": learner.n_theta, **metrics, **record})
+        if done % log.checkpoint_every == 0:
+            hooks.checkpoint(learner.arrays(), dict(learner.counters))
+            checkpointed = done
+        if hooks.should_stop():
+            break
+    if checkpointed != learner.counters["updates"]:
+        hooks.checkpoint(learner.arrays(), dict(learner.counters))
+    return dict(learner.counters)
