@@ -14,16 +14,22 @@ Options (``gym:ENV_ID?key=value&...``):
 - ``skill_dim``: dimension of the skill cube (default 2);
 - ``seed``: the reset seed that fixes the start state (default 0);
 - ``envs``: sub-environments of the vector environment (default 256);
+- ``action_noise``: std of Gaussian noise added to every primitive action, as a fraction of the
+  action space's half-width, before clipping to its bounds (default 0: the actions as given);
 - any other key is passed to ``gymnasium.make`` (e.g. ``goal_velocity=0.1``).
 
 Primitive bounds are the action space's (a ``Box`` with finite bounds); the observation space
 must be a flat ``Box``. The ground truth drawn in figures is the observation itself, framed by the
 observation space's bounds where they are finite.
 
-Choice where the issue is silent: transition randomness stays an explicit noise input, as for the
-built-in tasks. Each skill draws an integer ``seed`` noise; after the reset its sub-environment's
-random generator is re-seeded with it, so the same noise gives the same ``s_n`` (and a
-deterministic environment ignores it), while the start state stays the one of the reset seed.
+Choices where the issue is silent: transition randomness stays an explicit noise input, as for
+the built-in tasks. Each skill draws an integer ``seed`` noise; after the reset its
+sub-environment's random generator is re-seeded with it, so the same noise gives the same ``s_n``
+(and a deterministic environment ignores it), while the start state stays the one of the reset
+seed. ``action_noise`` exists because in a deterministic environment ``I(Z; S_n)`` of any
+one-to-one skillset is unbounded, and the measured nats would only tell how sharp the evaluation
+posterior can get; actuation noise (``four-rooms`` has ``0.003 xi`` per step) gives the task a
+finite capacity. Its draws are the noise ``xi`` ``[n, action size]``.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ from environments.base import Environment, NoiseSpec, NonFiniteActionError
 from environments.plugins import GYM_PREFIX, EnvironmentSpecError, Spec
 
 DEFAULTS = {"n": 5, "skill_dim": 2, "seed": 0, "envs": 256}
+NOISE_DEFAULT = 0.0
 SEED_HIGH = 2**31 - 1
 # Axis names where Gymnasium's documentation gives them (figures and `opeb envs list`).
 LABELS = {
@@ -64,8 +71,18 @@ def _gymnasium() -> Any:
 class GymRollout:
     """The ``rollout`` of a Gymnasium environment: a vector environment stepped on the host."""
 
-    def __init__(self, name: str, env_id: str, kwargs: dict[str, Any], settings: dict[str, int]):
+    def __init__(
+        self,
+        name: str,
+        env_id: str,
+        kwargs: dict[str, Any],
+        settings: dict[str, int],
+        action_noise: float = NOISE_DEFAULT,
+    ):
         self.name = name
+        self.action_noise = action_noise
+        self.low: np.ndarray | None = None
+        self.high: np.ndarray | None = None
         self.env_id = env_id
         self.kwargs = kwargs
         self.n = settings["n"]
@@ -93,6 +110,11 @@ class GymRollout:
         actions = actions.reshape(batch, self.n, -1)
         if not np.all(np.isfinite(actions)):
             raise NonFiniteActionError(f"{self.name}: actions hold NaN or infinity")
+        if self.action_noise > 0:
+            xi = np.asarray(noise["xi"], dtype=np.float32).reshape(actions.shape)
+            half = 0.5 * (self.high - self.low)
+            actions = actions + self.action_noise * half * xi
+        actions = np.clip(actions, self.low, self.high).astype(np.float32)
         seeds = np.asarray(noise["seed"]).reshape(batch)
         chunks = [
             self._run_chunk(actions[first : first + self.envs], seeds[first : first + self.envs])
@@ -137,9 +159,18 @@ def make_gym_environment(spec: Spec) -> Environment:
                 f"environment {str(spec)!r}: option {key} must be an integer >= {low}, "
                 f"got {value!r}"
             )
-    kwargs = {key: value for key, value in spec.options.items() if key not in DEFAULTS}
+    action_noise = spec.options.get("action_noise", NOISE_DEFAULT)
+    if not isinstance(action_noise, int | float) or isinstance(action_noise, bool) or not (
+        0 <= action_noise < math.inf
+    ):
+        raise EnvironmentSpecError(
+            f"environment {str(spec)!r}: option action_noise must be a number >= 0, "
+            f"got {action_noise!r}"
+        )
+    special = {*DEFAULTS, "action_noise"}
+    kwargs = {key: value for key, value in spec.options.items() if key not in special}
     name = str(spec)
-    rollout = GymRollout(name, env_id, kwargs, settings)
+    rollout = GymRollout(name, env_id, kwargs, settings, float(action_noise))
     try:
         probe = rollout.make()
     except gymnasium.error.Error as error:
@@ -163,6 +194,10 @@ def make_gym_environment(spec: Spec) -> Environment:
             f"observations ({first.tolist()} and {again.tolist()}); OPEB needs a single start state"
         )
     rollout.start = first
+    rollout.low, rollout.high = low.astype(np.float32), high.astype(np.float32)
+    noise = {"seed": NoiseSpec(shape=(), kind="integers", high=SEED_HIGH)}
+    if action_noise > 0:
+        noise["xi"] = NoiseSpec(shape=(settings["n"], len(low)), kind="normal")
     bounded = bool(np.all(np.isfinite(obs_low)) and np.all(np.isfinite(obs_high)))
     obs_dim = len(first)
     labels = LABELS.get(env_id, ())
@@ -177,7 +212,7 @@ def make_gym_environment(spec: Spec) -> Environment:
         truth_dim=obs_dim,
         s0=tuple(float(x) for x in first),
         truth_s0=tuple(float(x) for x in first),
-        noise={"seed": NoiseSpec(shape=(), kind="integers", high=SEED_HIGH)},
+        noise=noise,
         rollout=rollout,
         truth_labels=labels if len(labels) == obs_dim else (),
         truth_parts=("observation",) if obs_dim <= 2 else (),
