@@ -95,11 +95,15 @@ class GymRollout:
         """One plain environment (as ``gymnasium.make`` builds it, without its checker)."""
         return _gymnasium().make(self.env_id, disable_env_checker=True, **self.kwargs)
 
-    def _vector_env(self) -> Any:
-        if self._vector is None:
+    def _vector_env(self, batch: int) -> Any:
+        """The vector environment, grown (up to ``envs`` sub-environments) to fit ``batch``."""
+        size = min(self.envs, max(batch, 1))
+        if self._vector is None or self._vector.num_envs < size:
             from gymnasium.vector import SyncVectorEnv
 
-            self._vector = SyncVectorEnv([self.make] * self.envs)
+            if self._vector is not None:
+                self._vector.close()
+            self._vector = SyncVectorEnv([self.make] * size)
         return self._vector
 
     def __call__(self, a: Any, noise: dict[str, Any]) -> tuple[Any, Any]:
@@ -116,9 +120,10 @@ class GymRollout:
             actions = actions + self.action_noise * half * xi
         actions = np.clip(actions, self.low, self.high).astype(np.float32)
         seeds = np.asarray(noise["seed"]).reshape(batch)
+        size = self._vector_env(batch).num_envs
         chunks = [
-            self._run_chunk(actions[first : first + self.envs], seeds[first : first + self.envs])
-            for first in range(0, batch, self.envs)
+            self._run_chunk(actions[first : first + size], seeds[first : first + size])
+            for first in range(0, batch, size)
         ]
         out = np.concatenate(chunks) if chunks else np.zeros((0, len(self.start)), np.float32)
         s_n = xp.asarray(out[:, None, :], device=where)
@@ -127,11 +132,11 @@ class GymRollout:
     def _run_chunk(self, actions: np.ndarray, seeds: np.ndarray) -> np.ndarray:
         from gymnasium.utils import seeding
 
-        vector, count = self._vector_env(), len(actions)
-        pad = self.envs - count
+        vector, count = self._vector, len(actions)
+        pad = vector.num_envs - count
         if pad:
             actions = np.concatenate([actions, np.zeros((pad, *actions.shape[1:]), np.float32)])
-        obs, _ = vector.reset(seed=[self.seed] * self.envs)
+        obs, _ = vector.reset(seed=[self.seed] * vector.num_envs)
         if not np.array_equal(obs[:count], np.broadcast_to(self.start, obs[:count].shape)):
             raise EnvironmentSpecError(
                 f"{self.name}: a reset with seed {self.seed} gave another start state than before"
