@@ -6,7 +6,9 @@ it in ``checkpoints/`` (:mod:`opeb_cli.history`). On a terminal a progress bar s
 done and a few key metrics; otherwise each record prints one plain line. The first Ctrl-C asks
 the backend to stop after the current update and write its checkpoint, then exits with code 130;
 a second one aborts at once, keeping the last checkpoint. A run resumed from a checkpoint
-(:mod:`opeb_cli.resume`) continues in its own folder and appends to its ``metrics.jsonl``.
+(:mod:`opeb_cli.resume`) continues in its own folder and appends to its ``metrics.jsonl``. In a
+run of several processes (:mod:`opeb_cli.distributed`) process 0 alone writes; the others train
+with :class:`FollowerHooks`, which write nothing.
 """
 
 from __future__ import annotations
@@ -226,6 +228,57 @@ class RunHooks:
         }
 
 
+class FollowerHooks:
+    """The hooks of a process other than process 0 in a run of several: it trains beside
+    process 0 and writes nothing; process 0 decides when all stop (Ctrl-C, the time budget)."""
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        self.stop_reason: str | None = None
+
+    def record(self, metrics: dict[str, Any]) -> None:
+        pass
+
+    def checkpoint(self, arrays: dict[str, np.ndarray], counters: dict[str, Any]) -> None:
+        pass
+
+    def quick_eval(self, arrays: dict[str, np.ndarray]) -> dict[str, float]:
+        return {}
+
+    def should_stop(self) -> bool:
+        return False
+
+    def interrupt(self, signum: int, frame: Any) -> None:
+        """SIGINT (``torchrun`` passes Ctrl-C to every process): wait for process 0's decision;
+        a second one aborts."""
+        if self.stop_reason == "Ctrl-C":
+            raise KeyboardInterrupt
+        self.stop_reason = "Ctrl-C"
+
+
+def follow_training(
+    config: Config, backend: Backend, out_dir: Path, resume: ResumePlan | None = None
+) -> None:
+    """Train as a process other than 0 of a run of several: the same updates, no files."""
+    if resume is None:
+        check_run_dir(out_dir)
+    hooks = FollowerHooks(config)
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, hooks.interrupt) if in_main_thread else None
+    try:
+        if resume is None:
+            backend.train(config, hooks)
+        else:
+            backend.train(config, hooks, resume=resume.state)
+    except KeyboardInterrupt:
+        raise TrainingInterrupted from None
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGINT, previous or signal.SIG_DFL)
+    if hooks.stop_reason == "Ctrl-C":
+        raise TrainingInterrupted
+
+
 def run_training(
     config: Config,
     backend: Backend,
@@ -237,7 +290,8 @@ def run_training(
 
     Returns the checkpoint's path. Ctrl-C raises :class:`TrainingInterrupted` after saying where
     the checkpoint is; a non-finite value raises ``FloatingPointError`` and a checkpoint that
-    cannot be written :class:`TrainingFailed`, both naming the last good checkpoint.
+    cannot be written :class:`TrainingFailed`, both naming the last good checkpoint. In a run of
+    several processes this is process 0's part; the others run :func:`follow_training`.
     """
     budget = f"{config.budget.updates} updates"
     if config.budget.seconds is not None:
