@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from importlib import metadata
 
 from environments.base import Environment, NoiseSpec, NonFiniteActionError
 from environments.four_rooms import FOUR_ROOMS
@@ -50,7 +51,11 @@ def listing() -> list[Listing]:
     for source in plugin_sources():
         origin = source.distribution or "unknown package"
         rows.append(Listing(source.name, f"plug-in {source.target} from {origin}"))
-    rows.append(Listing(f"{GYM_PREFIX}ENV_ID", "Gymnasium adapter (any Box-space environment)"))
+    try:
+        gym = f"gymnasium {metadata.version('gymnasium')}"
+    except metadata.PackageNotFoundError:
+        gym = "needs: pip install 'gymnasium>=1.0'"
+    rows.append(Listing(f"{GYM_PREFIX}ENV_ID", f"Gymnasium adapter ({gym})"))
     return rows
 
 

@@ -114,7 +114,9 @@ def _noise(env: Environment, rng: np.random.Generator) -> str:
         if spec.kind == "integers" and not (isinstance(spec.high, int) and spec.high >= 1):
             raise _Failed(f"integer noise {name!r} needs high >= 1, got {spec.high!r}")
     drawn = env.sample_noise(rng, 2)
-    shapes = ", ".join(f"{name} {list(value.shape[1:])}" for name, value in drawn.items())
+    shapes = ", ".join(
+        f"{name} {list(value.shape[1:]) or 'one value'}" for name, value in drawn.items()
+    )
     return f"per skill: {shapes}" if drawn else "none: the environment is deterministic"
 
 

@@ -83,7 +83,11 @@ app.add_typer(viz_app, name="viz")
 
 @app.command()
 def train(
-    env: Annotated[str | None, typer.Option(help="Environment (opeb envs list).")] = None,
+    env: Annotated[
+        str | None,
+        typer.Option(help="Environment (opeb envs list): a name, gym:ENV_ID[?key=value&...], "
+        "or package.module:factory."),
+    ] = None,
     backend: Annotated[str | None, typer.Option(help="jax or torch.")] = None,
     algo: Annotated[
         str | None,
@@ -259,7 +263,13 @@ def presets_list() -> None:
     """Name, environment, estimator, policy size, budget and description of every preset."""
     table = Table("name", "environment", "estimator", "|theta|", "budget", "description")
     for name in presets.names():
-        config = resolve_config(None, name, None, [], None, None)
+        try:
+            config = resolve_config(None, name, None, [], None, None)
+        except ConfigError as error:  # e.g. a gym: preset without Gymnasium installed
+            raw = presets.load(name)
+            row = (str(raw.get("env", "")), str(raw.get("estimator", "")), "?", "")
+            table.add_row(name, *row, f"unavailable here: {error}")
+            continue
         env = environments.get_environment(config.env)
         n_theta = count_parameters(policy_sizes_of(config, env))
         budget = f"{config.budget.updates} updates"
@@ -278,13 +288,51 @@ def presets_show(name: Annotated[str, typer.Argument(help="Preset name.")]) -> N
 
 @envs_app.command("list")
 def envs_list() -> None:
-    """Name, sizes and description of every environment."""
-    table = Table("name", "obs_dim", "action_dim", "skill_dim", "description")
-    for name in environments.names():
-        env = environments.get_environment(name)
-        sizes = (env.obs_dim, env.action_dim, env.skill_dim)
-        table.add_row(name, *(str(size) for size in sizes), env.description)
+    """Name, source, sizes and description of every environment (built-in, plug-in, Gymnasium)."""
+    table = Table("name", "source", "obs_dim", "action_dim", "skill_dim", "description")
+    for row in environments.listing():
+        if row.name.startswith("gym:"):
+            sizes = ("-", "-", "-")
+            about = "a Gymnasium task with Box spaces; options n, skill_dim, seed, action_noise"
+        else:
+            try:
+                env = environments.get_environment(row.name)
+            except environments.UnknownEnvironmentError as error:
+                table.add_row(row.name, row.source, "?", "?", "?", f"cannot load: {error}")
+                continue
+            sizes = (str(env.obs_dim), str(env.action_dim), str(env.skill_dim))
+            about = env.description
+        table.add_row(row.name, row.source, *sizes, about)
     Console().print(table)
+
+
+@envs_app.command("check")
+def envs_check(
+    name: Annotated[
+        str,
+        typer.Argument(help="A name of opeb envs list, gym:ENV_ID[?options] or module:factory."),
+    ],
+) -> None:
+    """Validate an environment as SB3's check_env does; exit code 1 if a check fails.
+
+    Checks sizes, bounds, noise, shapes and dtypes, finite outputs, the same s_n for the same
+    noise, the error for NaN actions and, for a pure environment, jax.jit (if JAX is installed).
+    """
+    from environments.check import check_environment
+
+    env = environments.get_environment(name)
+    findings = check_environment(env)
+    table = Table("check", "result", "what it found", title=f"opeb envs check {name}")
+    marks = {True: "pass", False: "FAIL", None: "skipped"}
+    for finding in findings:
+        table.add_row(finding.check, marks[finding.passed], finding.detail)
+    Console(width=max(Console().width, 120)).print(table)
+    failed = [finding for finding in findings if finding.passed is False]
+    if failed:
+        typer.echo(f"{name}: {len(failed)} of {len(findings)} checks failed; first: "
+                   f"{failed[0].check}: {failed[0].detail}", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"{name}: all {len(findings)} checks passed")
 
 
 def _open_skillset(path: Path) -> tuple[Checkpoint, Skillset, Path]:

@@ -17,6 +17,7 @@ from pydantic import BaseModel, ValidationError
 
 import environments
 import presets
+from environments import plugins
 from opeb_cli.config import Config
 
 
@@ -96,7 +97,7 @@ def resolve_config(
     set_layer = parse_sets(sets)
     if preset is None:
         chosen_env = env or set_layer.get("env") or file_layer.get("env") or Config().env
-        preset = chosen_env if chosen_env in presets.names() else None
+        preset = default_preset(chosen_env)
     try:
         preset_layer = _mapping(presets.load(preset), f"preset {preset!r}") if preset else {}
     except presets.UnknownPresetError as error:
@@ -106,6 +107,9 @@ def resolve_config(
         for key, value in (("env", env), ("seed", seed), ("backend", backend), ("algo", algo))
         if value is not None
     }
+    below = set_layer.get("env") or file_layer.get("env") or preset_layer.get("env")
+    if env is not None and isinstance(below, str):  # --env gym:X keeps the preset's ?n=... of X
+        flags["env"] = _merge_env(below, env)
     merged: dict[str, Any] = {}
     for layer in (preset_layer, file_layer, set_layer, flags):
         merged = deep_merge(merged, layer)
@@ -114,10 +118,40 @@ def resolve_config(
     except ValidationError as error:
         raise ConfigError(describe_validation_error(error)) from None
     try:
+        config = config.model_copy(update={"env": environments.canonical(config.env)})
         environments.get_environment(config.env)
     except environments.UnknownEnvironmentError as error:
         raise ConfigError(str(error)) from None
     return config
+
+
+def default_preset(env: str) -> str | None:
+    """The preset of environment ``env``: the one named after it, else the one whose ``env``
+    names the same environment (its ``?options`` aside) and is not a ``-per-parameter`` variant."""
+    if env in presets.names():
+        return env
+    base = _env_base(env)
+    for name in presets.names():
+        raw = presets.load(name)
+        other = raw.get("env") if isinstance(raw, dict) else None
+        if not name.endswith("-per-parameter") and isinstance(other, str):
+            if base is not None and _env_base(other) == base:
+                return name
+    return None
+
+
+def _env_base(env: str) -> str | None:
+    try:
+        return plugins.parse_spec(env).base
+    except plugins.UnknownEnvironmentError:
+        return None
+
+
+def _merge_env(below: str, env: str) -> str:
+    try:
+        return plugins.merge_specs(below, env)
+    except plugins.UnknownEnvironmentError as error:
+        raise ConfigError(str(error)) from None
 
 
 def describe_validation_error(error: ValidationError) -> str:
