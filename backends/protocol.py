@@ -5,6 +5,10 @@ A backend trains from a validated :class:`~opeb_cli.config.Config`; it reports t
 never writes files itself. State crosses the boundary as flat named NumPy arrays, the layout of
 ``run.ckpt`` (see :mod:`opeb_cli.checkpoint`), so a checkpoint is independent of the framework.
 A backend that can continue a run takes ``resume``: a checkpoint's arrays and counters.
+
+Both backends split the per-parameter copies over devices or processes the same way
+(:func:`copy_blocks`: contiguous blocks of equal size, the last padded), so ``opeb devices`` can
+say how a run would be split without importing a framework.
 """
 
 from __future__ import annotations
@@ -57,3 +61,16 @@ class Backend(Protocol):
         and the counters, so the run continues exactly as if it had not stopped; a checkpoint
         without the full state raises :class:`~opeb_cli.checkpoint.CheckpointError`.
         """
+
+
+def padded_copies(count: int, parts: int) -> int:
+    """``count`` copies rounded up to a multiple of ``parts`` (devices or processes)."""
+    return -(-count // parts) * parts
+
+
+def copy_blocks(count: int, parts: int) -> list[tuple[int, int]]:
+    """The copies ``[start, stop)`` each of ``parts`` computes: contiguous blocks of
+    ``ceil(count / parts)``; the last blocks are short (or empty), and padded to that size with
+    copies whose results are dropped."""
+    block = padded_copies(count, parts) // parts
+    return [(min(count, i * block), min(count, (i + 1) * block)) for i in range(parts)]

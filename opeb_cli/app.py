@@ -1,4 +1,4 @@
-"""The ``opeb`` command line: train, eval, viz, presets and envs.
+"""The ``opeb`` command line: train, eval, viz, presets, envs and devices.
 
 Bad input anywhere (unknown environment, preset, backend or config key, a wrong type or an
 out-of-range value, a missing or foreign checkpoint) ends in one line on stderr and exit code 2,
@@ -27,6 +27,7 @@ from backends.core import count_parameters
 from opeb_cli.algos import check_backend
 from opeb_cli.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from opeb_cli.config import policy_sizes_of
+from opeb_cli.distributed import DistributedSetupError
 from opeb_cli.resolve import ConfigError, describe_validation_error, resolve_config
 from opeb_cli.skillset import Skillset
 from opeb_cli.training import (
@@ -34,6 +35,7 @@ from opeb_cli.training import (
     TrainingFailed,
     TrainingInterrupted,
     default_run_dir,
+    follow_training,
     jsonable,
     latest_checkpoint,
     run_training,
@@ -47,6 +49,7 @@ USER_ERRORS = (
     backends.BackendUnavailableError,
     environments.UnknownEnvironmentError,
     presets.UnknownPresetError,
+    DistributedSetupError,
 )
 
 
@@ -114,6 +117,24 @@ def train(
             help="Continue a run exactly from its run.ckpt (or a kept checkpoints/*.ckpt).",
         ),
     ] = None,
+    coordinator: Annotated[
+        str | None,
+        typer.Option(
+            metavar="HOST:PORT",
+            help="Several processes: process 0's address (default: JAX_COORDINATOR_ADDRESS, "
+            "or torchrun's MASTER_ADDR:MASTER_PORT).",
+        ),
+    ] = None,
+    num_processes: Annotated[
+        int | None,
+        typer.Option(
+            help="Several processes: how many (default: JAX_NUM_PROCESSES or WORLD_SIZE)."
+        ),
+    ] = None,
+    process_id: Annotated[
+        int | None,
+        typer.Option(help="Several processes: this one's index (default: JAX_PROCESS_ID or RANK)."),
+    ] = None,
 ) -> None:
     """Train a skillset; writes config.yaml, metrics.jsonl and run.ckpt into the run folder.
 
@@ -131,7 +152,11 @@ def train(
     With --resume, --preset, --config and --out are refused.
 
     metrics.jsonl loses its records newer than the checkpoint; then training appends to it.
+
+    Several processes (hosts, GPUs) train one run with --coordinator, --num-processes and
+    --process-id, or under torchrun; process 0 writes the run folder (opeb devices).
     """
+    flags = (coordinator, num_processes, process_id)
     if resume is not None:
         from opeb_cli.resume import plan_resume
 
@@ -152,12 +177,30 @@ def train(
             )
         check_backend(plan.config)
         learner = backends.get_backend(plan.config.backend)
-        run_training(plan.config, learner, plan.run_dir, Console(), resume=plan)
+        if _join_processes(plan.config.backend, *flags):
+            run_training(plan.config, learner, plan.run_dir, Console(), resume=plan)
+        else:
+            follow_training(plan.config, learner, plan.run_dir, resume=plan)
         return
     config = resolve_config(env, preset, config_file, sets or [], seed, backend, algo)
     check_backend(config)
     learner = backends.get_backend(config.backend)
-    run_training(config, learner, out if out is not None else default_run_dir(config), Console())
+    run_dir = out if out is not None else default_run_dir(config)
+    if _join_processes(config.backend, *flags):
+        run_training(config, learner, run_dir, Console())
+    else:
+        follow_training(config, learner, run_dir)
+
+
+def _join_processes(
+    backend: str, coordinator: str | None, count: int | None, index: int | None
+) -> bool:
+    """Join the run's other processes, if any; whether this one is process 0 (it writes)."""
+    from opeb_cli import distributed
+
+    processes = distributed.resolve(backend, coordinator, count, index)
+    distributed.start(backend, processes)
+    return processes.main
 
 
 @app.command("eval")
@@ -256,6 +299,26 @@ def viz_entropies(
 
     written = plots.draw_entropies(skillset, out or path.parent / "entropies.png", seed)
     console.print(f"wrote {written}", markup=False, highlight=False, soft_wrap=True)
+
+
+@app.command()
+def devices(
+    backend: Annotated[str, typer.Option(help="jax or torch.")] = "jax",
+    preset: Annotated[
+        str, typer.Option(help="Preset whose parameter-specific copies are split.")
+    ] = "four-rooms-per-parameter",
+    sets: Annotated[
+        list[str] | None,
+        typer.Option("--set", metavar="KEY.PATH=VALUE", help="Override one key (repeatable)."),
+    ] = None,
+) -> None:
+    """The backend, its devices, the mesh or world size, and how a preset's copies split."""
+    from opeb_cli import devices as device_info
+
+    config = resolve_config(None, preset, None, sets or [], None, backend)
+    backends.get_backend(config.backend)
+    for line in device_info.report_lines(config, preset):
+        typer.echo(line)
 
 
 @presets_app.command("list")
