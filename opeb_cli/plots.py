@@ -100,6 +100,10 @@ def _truth_axes(
 ) -> None:
     from matplotlib.patches import Rectangle
 
+    if skillset.env.truth_bounds is not None:  # a box of unequal sides (a Gymnasium Box space)
+        _bounded_axes(ax, skillset.env.truth_bounds, pair)
+        _label_truth_axes(ax, skillset, pair, title)
+        return
     half_width = skillset.env.truth_half_width
     if half_width is None:  # no declared arena: frame the points
         half_width = float(np.max(np.abs(points[np.isfinite(points)]), initial=1e-3)) * 1.05
@@ -111,6 +115,23 @@ def _truth_axes(
     ax.set_xlim(-half_width - margin, half_width + margin)
     ax.set_ylim(-half_width - margin, half_width + margin)
     ax.set_aspect("equal")
+    _label_truth_axes(ax, skillset, pair, title)
+
+
+def _bounded_axes(ax: Any, bounds: tuple[tuple[float, ...], ...], pair: tuple[int, int]) -> None:
+    """Frame the box ``low <= truth <= high`` of coordinates ``pair``, each axis its own scale."""
+    from matplotlib.patches import Rectangle
+
+    (x_low, y_low), (x_high, y_high) = ((side[i] for i in pair) for side in bounds)
+    ax.add_patch(
+        Rectangle((x_low, y_low), x_high - x_low, y_high - y_low, fill=False, lw=2.5, color="0.25")
+    )
+    x_margin, y_margin = 0.05 * (x_high - x_low), 0.05 * (y_high - y_low)
+    ax.set_xlim(x_low - x_margin, x_high + x_margin)
+    ax.set_ylim(y_low - y_margin, y_high + y_margin)
+
+
+def _label_truth_axes(ax: Any, skillset: Skillset, pair: tuple[int, int], title: str) -> None:
     labels = skillset.env.truth_labels
     ax.set_xlabel(labels[pair[0]] if len(labels) > pair[0] else f"truth {pair[0]}")
     ax.set_ylabel(labels[pair[1]] if len(labels) > pair[1] else f"truth {pair[1]}")
