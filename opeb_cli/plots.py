@@ -122,7 +122,8 @@ def _bounded_axes(ax: Any, bounds: tuple[tuple[float, ...], ...], pair: tuple[in
     """Frame the box ``low <= truth <= high`` of coordinates ``pair``, each axis its own scale."""
     from matplotlib.patches import Rectangle
 
-    (x_low, y_low), (x_high, y_high) = ((side[i] for i in pair) for side in bounds)
+    low, high = bounds
+    (x_low, y_low), (x_high, y_high) = (low[pair[0]], low[pair[1]]), (high[pair[0]], high[pair[1]])
     ax.add_patch(
         Rectangle((x_low, y_low), x_high - x_low, y_high - y_low, fill=False, lw=2.5, color="0.25")
     )

@@ -180,3 +180,23 @@ def test_env_flag_finds_the_preset_that_names_it_and_keeps_its_options() -> None
     assert other.env == "gym:Pendulum-v1?n=3" and other.description == ""
     with pytest.raises(ConfigError, match="option skill_dim must be an integer"):
         resolve_config(f"{MOUNTAIN_CAR}?skill_dim=0", None, None, [], None, None)
+
+
+def test_the_entropy_figure_frames_the_observation_space_axis_by_axis() -> None:
+    from conftest import skillset_arrays
+
+    from opeb_cli import plots
+    from opeb_cli.config import Config
+    from opeb_cli.skillset import Skillset
+
+    config = Config.model_validate(
+        {"env": f"{MOUNTAIN_CAR}?n=5", "policy": {"hidden": [8]}, "reward": {"hidden": [8]}}
+    )
+    arrays = skillset_arrays(config)
+    skillset = Skillset(get_environment(config.env), config, arrays["policy.theta"], 1.0, arrays)
+    terminal = plots.entropy_figure(skillset).axes[0]
+    assert terminal.get_xlabel() == "position" and terminal.get_ylabel() == "velocity"
+    x_low, x_high = terminal.get_xlim()
+    y_low, y_high = terminal.get_ylim()
+    assert x_low < -1.2 < 0.6 < x_high and x_high - x_low < 2.0
+    assert y_low < -0.07 < 0.07 < y_high and y_high - y_low < 0.16
