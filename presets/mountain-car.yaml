@@ -5,7 +5,8 @@
 # skillset would be unbounded. The pathwise estimator, as for four-rooms,
 # with a budget that trains in a few minutes on two CPU cores. The policy starts with larger
 # actions (init_scale 1) so the first phase already spreads the car and the abstraction's
-# standardisation of s_n is not fitted to a point.
+# standardisation of s_n is not fitted to a point. A policy step size of 3e-3 (decaying to 0.3 of
+# it) reached 4.2 quick nats by update 250 where four-rooms' 1e-3 (to 0.1) had 1.6 (README).
 description: Gymnasium MountainCarContinuous-v0, 60 steps per skill, pathwise, a few minutes.
 env: gym:MountainCarContinuous-v0?n=60&skill_dim=2&action_noise=0.1
 estimator: pathwise
@@ -19,8 +20,8 @@ interaction:
 policy:
   hidden: [32]
   init_scale: 1.0
-  lr: 1.0e-3
-  lr_final_fraction: 0.1
+  lr: 3.0e-3
+  lr_final_fraction: 0.3
   steps_per_update: 5
   batch: 256
 reward:
