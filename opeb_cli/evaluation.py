@@ -6,8 +6,10 @@ diagonal-Gaussian posterior ``q(z | s_n)`` on the 70% (keeping the parameters th
 the 10%), and report ``I^V = H(Z) + mean log q(z | s_n)`` on the held-out 20%. Nothing of the
 learner's own reward functions is used, so no method grades itself.
 
-The posterior is fitted by the backend named in ``score_samples`` (``backends.<name>.posterior``,
-imported only then), so importing this module (and ``opeb --help``) needs neither JAX nor torch.
+The posterior fit itself (network, initial weights, minibatches, step sizes, keep-the-best loop)
+is framework-neutral, in :mod:`opeb_cli.posterior_fit`; only its Adam steps run in the backend
+named in ``score_samples`` (``backends.<name>.posterior``, imported only then), so importing this
+module (and ``opeb --help``) needs neither JAX nor torch, and both backends give the same nats.
 """
 
 from __future__ import annotations

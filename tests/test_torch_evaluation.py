@@ -1,9 +1,8 @@
 """The torch posterior fit against the JAX one: the same protocol gives the same nats.
 
-The two fits share the samples and the split (NumPy, from the seed) but draw their initial
-weights and minibatches with their own generators, so they agree up to optimisation noise. On a
-skillset whose posterior the fit resolves within its steps, that noise is below the estimate's
-standard error (measured: 0.2 to 0.7 standard errors over seeds 0 to 3).
+The two fits share everything random (the split, the initial weights, every minibatch and the
+step sizes: NumPy, from the seed, in :mod:`opeb_cli.posterior_fit`), so they take the same steps
+up to float32 rounding, and after a full fit agree within the estimate's standard error.
 """
 
 from __future__ import annotations
@@ -16,7 +15,7 @@ pytest.importorskip("torch")
 
 from test_evaluation import FOUR_ROOMS, HandMadeSkillset  # noqa: E402
 
-from opeb_cli import evaluation  # noqa: E402
+from opeb_cli import evaluation, posterior_fit  # noqa: E402
 
 
 def test_torch_and_jax_fits_agree_within_the_standard_error() -> None:
@@ -32,6 +31,36 @@ def test_torch_and_jax_fits_agree_within_the_standard_error() -> None:
     assert 1.0 < jax_result.nats < 1.8
     assert abs(torch_result.nats - jax_result.nats) < jax_result.stderr
     np.testing.assert_array_equal(torch_result.test_index, jax_result.test_index)
+
+
+@pytest.mark.parametrize("image_shape", [None, (13, 13, 3)])
+def test_both_backends_take_the_same_steps(image_shape) -> None:
+    rng = np.random.default_rng(5)
+    n = 400
+    z = rng.uniform(-0.5, 0.5, (n, 2)).astype(np.float32)
+    if image_shape is None:
+        s_n = (0.3 * z + 0.01 * rng.normal(size=(n, 2))).astype(np.float32)
+    else:
+        s_n = rng.uniform(0, 1, (n, 13 * 13 * 3)).astype(np.float32)
+    results = [
+        evaluation.score_samples(
+            z, s_n, 1.0, 2, seed=4, steps=30, eval_every=10, image_shape=image_shape,
+            backend=backend,
+        )
+        for backend in ("jax", "torch")
+    ]
+    jax_result, torch_result = results
+    assert torch_result.best_step == jax_result.best_step
+    # Adam divides by the root of tiny second moments, so rounding grows to ~0.1% in 30 steps.
+    np.testing.assert_allclose(torch_result.test_log_q, jax_result.test_log_q, rtol=5e-3, atol=5e-3)
+
+
+def test_step_sizes_decay_from_the_learning_rate_to_zero() -> None:
+    rates = posterior_fit.learning_rates(4000)
+    assert rates[0] == pytest.approx(posterior_fit.LEARNING_RATE)
+    assert np.all(np.diff(rates) <= 0)
+    assert rates[-1] < 1e-3 * posterior_fit.LEARNING_RATE
+    assert rates[2000] == pytest.approx(0.5 * posterior_fit.LEARNING_RATE, rel=1e-3)
 
 
 def test_torch_fit_is_deterministic_for_a_seed_and_keeps_its_best_step() -> None:

@@ -1,51 +1,21 @@
-"""The evaluation protocol's posterior fit with JAX: a fresh ``q(u | s_n)`` trained by Adam.
+"""The evaluation posterior's Adam steps in JAX (the trainer of :mod:`opeb_cli.posterior_fit`).
 
-:mod:`opeb_cli.evaluation` owns the protocol (sampling, split, standardisation, the nats); this
-module owns only the fit of its diagonal-Gaussian posterior network, so that every backend can
-offer the same fit in its own framework (``fit_posterior`` with this signature). The network is
-a ReLU MLP ``HIDDEN`` wide ending in a Gaussian head (mean, log std); it is trained on random
-minibatches and the parameters with the best mean validation log-likelihood, checked every
-``eval_every`` steps, are kept.
-
-Image observations (``image_shape`` given, the flat ``x`` being row-major ``[row, col,
-channel]``) first pass the pointwise convolutional encoder of :func:`backends.core.
-pixel_encoder_apply`: ``ENCODER_CHANNELS`` 1x1 ReLU convolutions and a spatial soft-argmax,
-which turns each feature map into the expected ``(x, y)`` of its softmax over the pixels; those
-coordinates feed the MLP. Measured on ``qr-nav`` (README): a hand-made skillset scores 0.47 nats
-with an MLP on the flat image and 3.8 with this encoder (20,000 samples, 2,000 steps); 3x3
-kernels (``jax.lax.conv``) cost over ten times as much on CPU.
+The network, the initial weights, the minibatch indices and the keep-the-best loop are
+framework-neutral and live in :mod:`opeb_cli.posterior_fit`; this module runs a chunk of Adam
+steps as one jitted ``jax.lax.scan`` over the given indices, and the log-density of
+``q(u | x)``: the MLP's Gaussian head, after :func:`backends.core.pixel_encoder_apply` for images
+(the flat ``x`` being row-major ``[row, col, channel]``).
 """
 
 from __future__ import annotations
 
 import functools
-import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from backends import core
-
-HIDDEN = (256, 256, 256)
-LEARNING_RATE = 1e-3
-ENCODER_CHANNELS = (16, 16)
-
-
-@dataclass(frozen=True)
-class FittedPosterior:
-    """The best parameters found and the step they were found at."""
-
-    params: Any
-    best_step: int
-    image_shape: tuple[int, int, int] | None = None
-
-    def log_prob(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Per-sample ``log q(u | x)`` in nats."""
-        import jax.numpy as jnp
-
-        log_q = _log_prob(self.params, jnp.asarray(x), jnp.asarray(u), self.image_shape)
-        return np.asarray(log_q, dtype=np.float64)
+from opeb_cli import posterior_fit
 
 
 def fit_posterior(
@@ -56,69 +26,54 @@ def fit_posterior(
     batch: int,
     eval_every: int,
     image_shape: tuple[int, int, int] | None = None,
-) -> FittedPosterior:
+) -> posterior_fit.FittedPosterior:
     """Adam on ``-log q(u | x)`` from ``train`` ``(x, u)``; keep the best on ``valid``."""
-    import jax
-
-    image_shape = tuple(image_shape) if image_shape is not None else None
-    features = 2 * ENCODER_CHANNELS[-1] if image_shape else train[0].shape[1]
-    sizes = (features, *HIDDEN, 2 * train[1].shape[1])
-    tools = _fit_tools(batch, image_shape)
-    params, opt_state, data_key = tools.init(jax.random.PRNGKey(seed), sizes)
-    best, best_score, best_step, done = params, -math.inf, 0, 0
-    chunks = _chunks(steps, eval_every)
-    for chunk, chunk_key in zip(chunks, jax.random.split(data_key, len(chunks))):
-        params, opt_state = tools.run(params, opt_state, chunk_key, *train, chunk)
-        done += chunk
-        score = float(tools.mean_log_prob(params, *valid))
-        if score > best_score:
-            best, best_score, best_step = params, score, done
-    return FittedPosterior(jax.tree_util.tree_map(np.asarray, best), best_step, image_shape)
+    return posterior_fit.fit(
+        JaxPosteriorTrainer, train, valid, seed, steps, batch, eval_every, image_shape
+    )
 
 
-def _chunks(steps: int, every: int) -> list[int]:
-    return [every] * (steps // every) + ([steps % every] if steps % every else [])
+class JaxPosteriorTrainer:
+    """Parameters and Adam state on the default device, stepped by jitted scans."""
+
+    def __init__(
+        self,
+        params: dict[str, posterior_fit.Layers],
+        train: tuple[np.ndarray, np.ndarray],
+        valid: tuple[np.ndarray, np.ndarray],
+        image_shape: tuple[int, int, int] | None,
+    ) -> None:
+        import jax.numpy as jnp
+
+        self._tools = _fit_tools(image_shape)
+        self._params = {
+            name: [(jnp.asarray(w), jnp.asarray(b)) for w, b in layers]
+            for name, layers in params.items()
+        }
+        self._opt_state = self._tools.optimizer.init(self._params)
+        self._train = (jnp.asarray(train[0]), jnp.asarray(train[1]))
+        self._valid = (jnp.asarray(valid[0]), jnp.asarray(valid[1]))
+
+    def run(self, indices: np.ndarray, rates: np.ndarray) -> None:
+        self._params, self._opt_state = self._tools.run(
+            self._params, self._opt_state, *self._train, indices, rates
+        )
+
+    def validation_score(self) -> float:
+        return float(self._tools.mean_log_prob(self._params, *self._valid))
+
+    def snapshot(self) -> Any:
+        # JAX arrays are immutable: later steps build new ones and leave these as they are.
+        return self._params
+
+    def log_prob(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        import jax.numpy as jnp
+
+        log_q = self._tools.log_prob(params, jnp.asarray(x), jnp.asarray(u))
+        return np.asarray(log_q, dtype=np.float64)
 
 
-def _init_mlp(key: Any, sizes: tuple[int, ...]) -> list[tuple[Any, Any]]:
-    """Weights and biases uniform in ``+-1/sqrt(fan_in)``.
-
-    Measured: with zero biases the ReLU kinks all start at the origin and the hand-made
-    four-rooms skillset needs two to three times as many steps to reach its score.
-    """
-    import jax
-
-    layers = []
-    keys = jax.random.split(key, 2 * (len(sizes) - 1))
-    for index, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
-        bound = 1.0 / math.sqrt(n_in)
-        weight = jax.random.uniform(keys[2 * index], (n_in, n_out), minval=-bound, maxval=bound)
-        bias = jax.random.uniform(keys[2 * index + 1], (n_out,), minval=-bound, maxval=bound)
-        layers.append((weight, bias))
-    return layers
-
-
-def _uniform(key: Any, shape: tuple[int, ...], fan_in: int) -> Any:
-    import jax
-
-    bound = 1.0 / math.sqrt(fan_in)
-    return jax.random.uniform(key, shape, minval=-bound, maxval=bound)
-
-
-def _init_encoder(key: Any, image_shape: tuple[int, int, int]) -> list[tuple[Any, Any]]:
-    """The pointwise layers ``[in, out]`` and biases, uniform in ``+-1/sqrt(fan_in)``."""
-    import jax
-
-    layers, n_in = [], image_shape[2]
-    keys = jax.random.split(key, 2 * len(ENCODER_CHANNELS))
-    for index, n_out in enumerate(ENCODER_CHANNELS):
-        weight = _uniform(keys[2 * index], (n_in, n_out), n_in)
-        layers.append((weight, _uniform(keys[2 * index + 1], (n_out,), n_in)))
-        n_in = n_out
-    return layers
-
-
-def _log_prob(params: Any, x: Any, u: Any, image_shape: tuple[int, int, int] | None = None) -> Any:
+def _log_prob(params: Any, x: Any, u: Any, image_shape: tuple[int, int, int] | None) -> Any:
     """Per-sample ``log q(u | x)`` of the posterior network."""
     import jax
 
@@ -126,50 +81,45 @@ def _log_prob(params: Any, x: Any, u: Any, image_shape: tuple[int, int, int] | N
         x = core.pixel_encoder_apply(
             params["encoder"], x, image_shape, detach=jax.lax.stop_gradient
         )
-        params = params["head"]
-    mean, log_std = core.gaussian_head(core.mlp_apply(params, x, "relu"))
+    mean, log_std = core.gaussian_head(core.mlp_apply(params["head"], x, "relu"))
     return core.gaussian_log_prob(u, mean, log_std)
 
 
-@dataclass(frozen=True)
 class _FitTools:
-    init: Any
-    run: Any
-    mean_log_prob: Any
+    """The optimiser and the jitted functions of one image shape, built once."""
+
+    def __init__(self, image_shape: tuple[int, int, int] | None) -> None:
+        import jax
+        import jax.numpy as jnp
+        import optax
+
+        # Adam's direction; the step size of each step comes with its minibatch.
+        self.optimizer = optax.scale_by_adam()
+
+        def loss(params: Any, x: Any, u: Any) -> Any:
+            return -jnp.mean(_log_prob(params, x, u, image_shape))
+
+        def step(carry: Any, draw: Any, x: Any, u: Any) -> tuple[Any, None]:
+            params, opt_state = carry
+            index, rate = draw
+            grads = jax.grad(loss)(params, x[index], u[index])
+            direction, opt_state = self.optimizer.update(grads, opt_state, params)
+            params = jax.tree_util.tree_map(lambda p, d: p - rate * d, params, direction)
+            return (params, opt_state), None
+
+        @jax.jit
+        def run(params: Any, opt_state: Any, x: Any, u: Any, indices: Any, rates: Any) -> Any:
+            body = functools.partial(step, x=x, u=u)
+            carry, _ = jax.lax.scan(body, (params, opt_state), (indices, rates))
+            return carry
+
+        self.run = run
+        self.log_prob = jax.jit(lambda params, x, u: _log_prob(params, x, u, image_shape))
+        self.mean_log_prob = jax.jit(
+            lambda params, x, u: jnp.mean(_log_prob(params, x, u, image_shape))
+        )
 
 
 @functools.cache
-def _fit_tools(batch: int, image_shape: tuple[int, int, int] | None) -> _FitTools:
-    """The jitted initialisation, training chunk and validation score, built once per batch."""
-    import jax
-    import jax.numpy as jnp
-    import optax
-
-    optimizer = optax.adam(LEARNING_RATE)
-
-    @functools.partial(jax.jit, static_argnums=1)
-    def init(key: Any, sizes: tuple[int, ...]) -> Any:
-        init_key, encoder_key, data_key = jax.random.split(key, 3)
-        params = _init_mlp(init_key, sizes)
-        if image_shape is not None:
-            params = {"encoder": _init_encoder(encoder_key, image_shape), "head": params}
-        return params, optimizer.init(params), data_key
-
-    def loss(params: Any, x: Any, u: Any) -> Any:
-        return -jnp.mean(_log_prob(params, x, u, image_shape))
-
-    def step(carry: Any, key: Any, x: Any, u: Any) -> tuple[Any, None]:
-        params, opt_state = carry
-        index = jax.random.randint(key, (batch,), 0, x.shape[0])
-        grads = jax.grad(loss)(params, x[index], u[index])
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return (optax.apply_updates(params, updates), opt_state), None
-
-    @functools.partial(jax.jit, static_argnums=5)
-    def run(params: Any, opt_state: Any, key: Any, x: Any, u: Any, n_steps: int) -> Any:
-        body = functools.partial(step, x=x, u=u)
-        carry, _ = jax.lax.scan(body, (params, opt_state), jax.random.split(key, n_steps))
-        return carry
-
-    mean_log_prob = jax.jit(lambda params, x, u: jnp.mean(_log_prob(params, x, u, image_shape)))
-    return _FitTools(init=init, run=run, mean_log_prob=mean_log_prob)
+def _fit_tools(image_shape: tuple[int, int, int] | None) -> _FitTools:
+    return _FitTools(image_shape)

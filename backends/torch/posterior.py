@@ -1,49 +1,23 @@
-"""The evaluation protocol's posterior fit with torch: a fresh ``q(u | s_n)`` trained by Adam.
+"""The evaluation posterior's Adam steps in torch (the trainer of :mod:`opeb_cli.posterior_fit`).
 
-The same fit as ``backends/jax/posterior.py`` (the interface :mod:`opeb_cli.evaluation` calls):
-a ReLU MLP ``HIDDEN`` wide ending in a Gaussian head (mean, log std), weights and biases uniform in
-``+-1/sqrt(fan_in)``, Adam with step ``LEARNING_RATE`` on random minibatches (drawn with
-replacement), and the parameters with the best mean validation log-likelihood, checked every
-``eval_every`` steps, kept. Image observations first pass the pointwise convolutional encoder
-with a spatial soft-argmax of :func:`backends.core.pixel_encoder_apply`. Everything random comes
-from a ``torch.Generator`` seeded with ``seed``: the numbers are deterministic for a seed, but
-not those of the JAX fit (another generator); the two agree within the estimate's standard error
+The network, the initial weights, the minibatch indices and the keep-the-best loop are
+framework-neutral and live in :mod:`opeb_cli.posterior_fit`; this module runs the Adam steps
+(``torch.optim.Adam``, fused) over the given indices and the log-density of ``q(u | x)``: the
+MLP's Gaussian head, after :func:`backends.core.pixel_encoder_apply` for images. From the same
+start on the same minibatches it follows the JAX fit up to float32 rounding
 (``tests/test_torch_evaluation.py``).
 """
 
 from __future__ import annotations
-
-import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from backends import core
 from backends.torch import runtime
-
-HIDDEN = (256, 256, 256)
-LEARNING_RATE = 1e-3
-ENCODER_CHANNELS = (16, 16)
+from opeb_cli import posterior_fit
 
 Layers = list[tuple[torch.Tensor, torch.Tensor]]
-
-
-@dataclass(frozen=True)
-class FittedPosterior:
-    """The best parameters found and the step they were found at."""
-
-    params: dict[str, Layers]
-    best_step: int
-    image_shape: tuple[int, int, int] | None = None
-
-    def log_prob(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Per-sample ``log q(u | x)`` in nats."""
-        with torch.no_grad():
-            log_q = _log_prob(
-                self.params, _tensor(x), _tensor(u), self.image_shape
-            )
-        return log_q.numpy().astype(np.float64)
 
 
 def fit_posterior(
@@ -54,56 +28,65 @@ def fit_posterior(
     batch: int,
     eval_every: int,
     image_shape: tuple[int, int, int] | None = None,
-) -> FittedPosterior:
+) -> posterior_fit.FittedPosterior:
     """Adam on ``-log q(u | x)`` from ``train`` ``(x, u)``; keep the best on ``valid``."""
     runtime.configure_threads()
-    image_shape = tuple(image_shape) if image_shape is not None else None
-    generator = torch.Generator().manual_seed(seed)
-    features = 2 * ENCODER_CHANNELS[-1] if image_shape else train[0].shape[1]
-    params = {"head": _init_mlp(generator, (features, *HIDDEN, 2 * train[1].shape[1]))}
-    if image_shape is not None:
-        params["encoder"] = _init_mlp(generator, (image_shape[2], *ENCODER_CHANNELS))
-    leaves = [tensor for layers in params.values() for layer in layers for tensor in layer]
-    for tensor in leaves:
-        tensor.requires_grad_(True)
-    optimizer = torch.optim.Adam(leaves, lr=LEARNING_RATE, fused=True)
-    x, u = _tensor(train[0]), _tensor(train[1])
-    x_valid, u_valid = _tensor(valid[0]), _tensor(valid[1])
-    best, best_score, best_step = _snapshot(params), -math.inf, 0
-    for step in range(1, steps + 1):
-        index = torch.randint(0, x.shape[0], (batch,), generator=generator)
-        loss = -torch.mean(_log_prob(params, x[index], u[index], image_shape))
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        if step % eval_every == 0 or step == steps:
-            with torch.no_grad():
-                score = float(torch.mean(_log_prob(params, x_valid, u_valid, image_shape)))
-            if score > best_score:
-                best, best_score, best_step = _snapshot(params), score, step
-    return FittedPosterior(best, best_step, image_shape)
+    return posterior_fit.fit(
+        TorchPosteriorTrainer, train, valid, seed, steps, batch, eval_every, image_shape
+    )
+
+
+class TorchPosteriorTrainer:
+    """Leaf tensors with gradients and a fused Adam over them."""
+
+    def __init__(
+        self,
+        params: dict[str, posterior_fit.Layers],
+        train: tuple[np.ndarray, np.ndarray],
+        valid: tuple[np.ndarray, np.ndarray],
+        image_shape: tuple[int, int, int] | None,
+    ) -> None:
+        self._image_shape = image_shape
+        self._params = {
+            name: [(_tensor(w).requires_grad_(True), _tensor(b).requires_grad_(True))
+                   for w, b in layers]
+            for name, layers in params.items()
+        }
+        leaves = [tensor for layers in self._params.values() for pair in layers for tensor in pair]
+        self._optimizer = torch.optim.Adam(leaves, lr=posterior_fit.LEARNING_RATE, fused=True)
+        self._train = (_tensor(train[0]), _tensor(train[1]))
+        self._valid = (_tensor(valid[0]), _tensor(valid[1]))
+
+    def run(self, indices: np.ndarray, rates: np.ndarray) -> None:
+        x, u = self._train
+        group = self._optimizer.param_groups[0]
+        for index, rate in zip(
+            torch.from_numpy(np.ascontiguousarray(indices, dtype=np.int64)), rates.tolist()
+        ):
+            group["lr"] = rate
+            loss = -torch.mean(_log_prob(self._params, x[index], u[index], self._image_shape))
+            self._optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self._optimizer.step()
+
+    def validation_score(self) -> float:
+        with torch.no_grad():
+            return float(torch.mean(_log_prob(self._params, *self._valid, self._image_shape)))
+
+    def snapshot(self) -> dict[str, Layers]:
+        return {
+            name: [(w.detach().clone(), b.detach().clone()) for w, b in layers]
+            for name, layers in self._params.items()
+        }
+
+    def log_prob(self, params: dict[str, Layers], x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            log_q = _log_prob(params, _tensor(x), _tensor(u), self._image_shape)
+        return log_q.numpy().astype(np.float64)
 
 
 def _tensor(array: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
-
-
-def _snapshot(params: dict[str, Layers]) -> dict[str, Layers]:
-    return {
-        name: [(w.detach().clone(), b.detach().clone()) for w, b in layers]
-        for name, layers in params.items()
-    }
-
-
-def _init_mlp(generator: torch.Generator, sizes: tuple[int, ...]) -> Layers:
-    """Weights and biases uniform in ``+-1/sqrt(fan_in)`` (as the JAX fit: see its module)."""
-    layers = []
-    for n_in, n_out in zip(sizes[:-1], sizes[1:]):
-        bound = 1.0 / math.sqrt(n_in)
-        weight = (2.0 * torch.rand(n_in, n_out, generator=generator) - 1.0) * bound
-        bias = (2.0 * torch.rand(n_out, generator=generator) - 1.0) * bound
-        layers.append((weight, bias))
-    return layers
+    return torch.from_numpy(np.array(array, dtype=np.float32, copy=True))
 
 
 def _log_prob(
