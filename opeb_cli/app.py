@@ -321,6 +321,64 @@ def devices(
         typer.echo(line)
 
 
+@app.command()
+def report(
+    env: Annotated[
+        list[str] | None,
+        typer.Option(help="Environment to train (repeatable); default four-rooms, none if --from."),
+    ] = None,
+    algo: Annotated[
+        list[str] | None,
+        typer.Option(help="Algorithm (repeatable): opeb, eb, vic, gcrl; default all four."),
+    ] = None,
+    seeds: Annotated[int, typer.Option(min=1, help="Seeds 0..N-1 per algorithm.")] = 3,
+    samples: Annotated[int, typer.Option(min=20, help="Fresh skills per evaluation.")] = 20000,
+    updates: Annotated[
+        list[str] | None,
+        typer.Option(metavar="ALGO=N", help="An algorithm's update budget (repeatable)."),
+    ] = None,
+    sets: Annotated[
+        list[str] | None,
+        typer.Option("--set", metavar="KEY.PATH=VALUE", help="Override a key in every run."),
+    ] = None,
+    gather: Annotated[
+        list[Path] | None,
+        typer.Option("--from", help="Also gather every run folder under this folder."),
+    ] = None,
+    out: Annotated[Path, typer.Option(help="Report folder (runs/ inside it).")] = Path("report"),
+) -> None:
+    """Train (or gather) seeds x algorithms x environments; write Table 1 and a nats plot.
+
+    Writes table.md, results.json and nats-vs-interactions.png into --out; a run folder
+    --out/runs/ENV/ALGO/seed-N that holds a run.ckpt is gathered, not trained again.
+    """
+    from opeb_cli import report as reporting
+
+    console = Console()
+    envs = env if env is not None else ([] if gather else ["four-rooms"])
+    budgets = reporting.parse_updates(updates or [])
+    configs = reporting.plan_configs(
+        envs, algo or list(reporting.ALGO_ORDER), list(range(seeds)), budgets, sets or []
+    )
+    for folder in gather or []:
+        if not folder.is_dir():
+            raise RunDirError(f"--from {str(folder)!r} is not a folder")
+    folders = []
+    for config in configs:
+        folder = reporting.run_dir_of(out, config.env, config.algo, config.seed)
+        reporting.ensure_trained(config, folder, console)
+        folders.append(folder)
+    for folder in gather or []:
+        folders += [path for path in reporting.find_runs(folder) if path not in folders]
+    if not folders:
+        raise RunDirError("nothing to report: no runs to train and none found under --from")
+    results = [reporting.load_result(folder, samples, console) for folder in folders]
+    table, data, figure = reporting.write_report(results, out)
+    typer.echo(table.read_text("utf-8"))
+    for path in (table, data, figure):
+        console.print(f"wrote {path}", markup=False, highlight=False, soft_wrap=True)
+
+
 @presets_app.command("list")
 def presets_list() -> None:
     """Name, environment, estimator, policy size, budget and description of every preset."""
