@@ -11,6 +11,7 @@ counters back, checking their types.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
@@ -54,12 +55,18 @@ def restore_counters(counters: dict[str, Any], saved: dict[str, Any]) -> None:
 
 
 def run_loop(
-    learner: LoopLearner, config: Config, hooks: TrainingHooks, resumed: bool
+    learner: LoopLearner,
+    config: Config,
+    hooks: TrainingHooks,
+    resumed: bool,
+    agree: Callable[[bool], bool] | None = None,
 ) -> dict[str, Any]:
     """Train ``learner`` until the update budget is spent or the hooks ask to stop.
 
     ``resumed``: the learner continues a checkpoint (its update count is already written, so
-    stopping at once writes nothing new). Returns the final counters.
+    stopping at once writes nothing new). ``agree``: in a run of several processes, turns this
+    process's wish to stop into the decision of process 0, so that all stop after the same
+    update. Returns the final counters.
     """
     log = config.logging
     started = time.perf_counter()
@@ -77,7 +84,10 @@ def run_loop(
         if done % log.checkpoint_every == 0:
             hooks.checkpoint(learner.arrays(), dict(learner.counters))
             checkpointed = done
-        if hooks.should_stop():
+        stop = hooks.should_stop()
+        if agree is not None:
+            stop = agree(stop)
+        if stop:
             break
     if checkpointed != learner.counters["updates"]:
         hooks.checkpoint(learner.arrays(), dict(learner.counters))

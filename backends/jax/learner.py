@@ -13,6 +13,7 @@ and continues exactly as the uninterrupted run would.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -20,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from backends.core import count_parameters
-from backends.jax import networks, objective, pathwise, replay
+from backends.jax import networks, objective, pathwise, replay, sharding
 from backends.jax import state as state_io
 from backends.jax.networks import CANDIDATE_FEATURES
 from backends.loop import restore_counters, run_loop
@@ -40,9 +41,20 @@ class NonFiniteTrainingError(FloatingPointError):
 
 
 def describe_devices() -> str:
-    """The devices JAX trains on, for the record: e.g. ``1 x cpu``."""
-    devices = jax.devices()
-    return f"{len(devices)} x {devices[0].platform}"
+    """The device JAX trains on without a mesh, for the record: ``1 x cpu`` (``(2 processes)``
+    added when several processes each compute the same update)."""
+    return sharding.describe(jax.devices()[:1])
+
+
+def copies_mesh(config: Config, devices: list[Any] | None = None) -> sharding.CopiesMesh | None:
+    """The mesh the per-parameter copies are spread over: ``devices`` (default: all visible
+    devices) when there are several; ``None`` with one device, and for the pathwise estimator,
+    which has no copies axis (every process then computes the same update on its first
+    device)."""
+    devices = jax.devices() if devices is None else devices
+    if config.estimator != "per-parameter" or len(devices) == 1:
+        return None
+    return sharding.CopiesMesh.over(devices)
 
 
 def make_problem(config: Config, env: Environment) -> objective.Problem:
@@ -78,31 +90,42 @@ def _noise(env: Environment, key: jax.Array, batch: int) -> dict[str, jax.Array]
 
 
 class Learner:
-    """One OPEB training run with the JAX backend."""
+    """One OPEB training run with the JAX backend (on ``devices``, default: all visible)."""
 
-    def __init__(self, config: Config) -> None:
+    def __init__(self, config: Config, devices: list[Any] | None = None) -> None:
         self.config = config
         self.env = get_environment(config.env)
         self.problem = make_problem(config, self.env)
+        self.mesh = copies_mesh(config, devices)
         if config.estimator == "pathwise":
             self.update, init_opt = pathwise.make_update(self.problem, config)
         else:
             from backends.jax import per_parameter
 
-            self.update, init_opt = per_parameter.make_update(self.problem, config)
+            self.update, init_opt = per_parameter.make_update(self.problem, config, self.mesh)
         self.key = jax.random.PRNGKey(config.seed)
         self.counters = {
             "updates": 0,
             "skills_executed": 0,
             "primitive_steps": 0,
             "train_seconds": 0.0,
-            "devices": describe_devices(),
+            "devices": describe_devices() if self.mesh is None else self.mesh.describe(),
         }
-        self.state = self._initial_state(init_opt)
+        self.state = self._place(self._initial_state(init_opt))
+        self.key = self._place(self.key)
         self._finite_names, self._all_finite = state_io.make_finite_check(self.state)
-        self._act = jax.jit(self._act_fn)
-        self._execute = jax.jit(self.env.execute)
-        self._store_and_measure = jax.jit(self._store_and_measure_fn)
+        self._act = self._jit(self._act_fn)
+        self._execute = self._jit(self.env.execute)
+        self._store_and_measure = self._jit(self._store_and_measure_fn)
+
+    def _place(self, tree: Any) -> Any:
+        """With a mesh, ``tree`` replicated on all its devices; else ``tree`` as it is."""
+        return tree if self.mesh is None else self.mesh.place(tree)
+
+    def _jit(self, fn: Any) -> Any:
+        if self.mesh is None:
+            return jax.jit(fn)
+        return jax.jit(fn, out_shardings=self.mesh.replicated)
 
     @property
     def n_theta(self) -> int:
@@ -110,14 +133,14 @@ class Learner:
 
     def restore(self, arrays: dict[str, np.ndarray], counters: dict[str, Any]) -> None:
         """Continue from a checkpoint's arrays and counters (raises ``CheckpointError``)."""
-        self.state = state_io.arrays_to_state(self.state, arrays)
+        self.state = self._place(state_io.arrays_to_state(self.state, arrays))
         key = arrays.get(RNG_KEY)
         if key is None or key.shape != self.key.shape or key.dtype != self.key.dtype:
             raise CheckpointError(
                 f"the checkpoint lacks a JAX random key {RNG_KEY!r} (uint32[2]): it can be "
                 "evaluated but not resumed"
             )
-        self.key = jnp.asarray(key)
+        self.key = self._place(jnp.asarray(key))
         restore_counters(self.counters, counters)
 
     def _next_key(self) -> jax.Array:
@@ -231,4 +254,13 @@ def train(
     learner = Learner(config)
     if resume is not None:
         learner.restore(resume.arrays, resume.counters)
-    return run_loop(learner, config, hooks, resumed=resume is not None)
+    return run_loop(learner, config, hooks, resumed=resume is not None, agree=agree_on_stop())
+
+
+def agree_on_stop() -> Callable[[bool], bool] | None:
+    """With several processes, process 0's stop decision for all of them; else ``None``."""
+    if jax.process_count() == 1:
+        return None
+    from jax.experimental import multihost_utils
+
+    return lambda stop: bool(multihost_utils.broadcast_one_to_all(np.int32(stop)))

@@ -6,6 +6,7 @@ and inner critic ``kappa_i``. It scores candidates ``theta~ = theta + noise * ep
 greedy ``theta`` with entry ``i`` moved; for the last copy, ``log l~ = log l + side noise * eps``),
 and its networks see the normalised perturbation ``eps`` as their candidate feature. All copies
 are stacked on one leading axis and ``jax.vmap``-ed; the whole update is one jitted function.
+With several devices the copies axis is laid over a one-axis mesh (:mod:`backends.jax.sharding`).
 
 Per update:
 1. the shared reward functions take ``reward.inner_steps`` Eq.-7 steps at the current skillset;
@@ -30,7 +31,7 @@ import optax
 
 from backends import core
 from backends.core import count_parameters
-from backends.jax import objective, steps
+from backends.jax import objective, sharding, steps
 from backends.jax.networks import CANDIDATE_FEATURES
 from backends.jax.pathwise import decaying
 from opeb_cli.config import Config
@@ -43,8 +44,12 @@ def _policy_optimiser(config: Config) -> optax.GradientTransformation:
     return optax.adam(lr)
 
 
-def make_update(problem, config: Config):
-    """The jitted per-parameter update ``(state, key) -> (state, metrics)`` and its init."""
+def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None):
+    """The jitted per-parameter update ``(state, key) -> (state, metrics)`` and its init.
+
+    With ``mesh``, the copies are spread over its devices (:mod:`backends.jax.sharding`) and the
+    update takes and returns a state replicated on all of them.
+    """
     pp = config.per_parameter
     n_theta = count_parameters(problem.policy_sizes)
     n_copies = n_theta + 1
@@ -123,36 +128,49 @@ def make_update(problem, config: Config):
         nets = {**trainable, "kl_critic": kl_layers}
         return nets, (reward_opt, kl_opt), kappa, {"reward": jnp.mean(rewards), "slope": slope}
 
-    def copies_round(state, key):
-        shared = state["nets"]
-        nets = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_copies, *x.shape)), shared)
+    devices = 1 if mesh is None else mesh.size
+    n_padded = sharding.padded(n_copies, devices)
+
+    def copies_block(kappa, indices, keys, shared, theta, log_side, buffer, obs_stats):
+        """A block of copies (all of them on one device), every inner step: ``kappa``
+        ``[block, 3]`` and per-copy metrics ``[block, steps]``."""
+        block = indices.shape[0]
+        nets = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (block, *x.shape)), shared)
         opt_state = jax.vmap(
             lambda n: steps.init_reward_opt_state(copy_optimiser, copy_kl_optimiser, n)
         )(nets)
-        indices = jnp.arange(n_copies)
 
-        def inner(carry, step_key):
+        def inner(carry, copy_keys):
             nets, opt_state, kappa = carry
-            copy_keys = jax.random.split(step_key, n_copies)
             nets, opt_state, kappa, metrics = jax.vmap(
                 copy_step, in_axes=(0, 0, 0, 0, 0, None, None, None, None)
-            )(
-                nets,
-                opt_state,
-                kappa,
-                indices,
-                copy_keys,
-                state["theta"],
-                state["log_side"],
-                state["replay"],
-                state["obs_stats"],
-            )
+            )(nets, opt_state, kappa, indices, copy_keys, theta, log_side, buffer, obs_stats)
             return (nets, opt_state, kappa), metrics
 
         (_, _, kappa), metrics = jax.lax.scan(
-            inner, (nets, opt_state, state["kappa"]), jax.random.split(key, pp.inner_steps)
+            inner, (nets, opt_state, kappa), jnp.swapaxes(keys, 0, 1)
         )
-        return {**state, "kappa": kappa}, metrics
+        return kappa, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), metrics)
+
+    run_copies = copies_block if mesh is None else mesh.over_copies(copies_block, copy_args=3)
+
+    def copies_round(state, key):
+        step_keys = jax.random.split(key, pp.inner_steps)
+        # [copies, steps, key]: copy i's key at each inner step, as the unsharded scan drew it.
+        keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, n_copies))(step_keys), 0, 1)
+        kappa, metrics = run_copies(
+            sharding.pad_copies(state["kappa"], n_padded),
+            jnp.arange(n_padded),
+            sharding.pad_copies(keys, n_padded),
+            state["nets"],
+            state["theta"],
+            state["log_side"],
+            state["replay"],
+            state["obs_stats"],
+        )
+        # Padded copies end here: only the first n_copies are read.
+        metrics = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[:n_copies], 0, 1), metrics)
+        return {**state, "kappa": kappa[:n_copies]}, metrics
 
     def pathwise_gradient(state, key):
         k_u, k_e = jax.random.split(key)
@@ -209,4 +227,6 @@ def make_update(problem, config: Config):
             "kappa": jnp.zeros((n_copies, 3), jnp.float32),
         }
 
-    return jax.jit(update), init_opt
+    if mesh is None:
+        return jax.jit(update), init_opt
+    return jax.jit(update, out_shardings=mesh.replicated), init_opt
