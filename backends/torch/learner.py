@@ -23,6 +23,7 @@ from backends.core import count_parameters
 from backends.loop import restore_counters, run_loop
 from backends.protocol import ResumeState, TrainingHooks
 from backends.torch import objective, resume, runtime
+from backends.torch.distributed import Ranks
 from backends.torch.networks import CANDIDATE_FEATURES
 from backends.torch.pathwise import Pathwise
 from backends.torch.state import State, initial_state
@@ -96,7 +97,7 @@ class Learner:
             "skills_executed": 0,
             "primitive_steps": 0,
             "train_seconds": 0.0,
-            "devices": runtime.describe_devices(),
+            "devices": runtime.describe_devices(Ranks.current().world),
         }
         self.state = initial_state(config, self.env, self.generator)
         self.estimator = make_estimator(self.problem, config, self.state)
@@ -174,12 +175,14 @@ class Learner:
         self._check_finite(update)
         self.counters["updates"] += 1
         elapsed = time.perf_counter() - started
-        return {
+        row = {
             **measured,
             **metrics,
             "skill_side": float(torch.exp(self.state.log_side)),
             "updates_per_second": 1.0 / max(elapsed, 1e-9),
         }
+        ranks = Ranks.current()
+        return row if ranks.world == 1 else ranks.mean(row)
 
     def _check_finite(self, update: int) -> None:
         """Raise when a parameter or optimiser state holds NaN or infinity (one norm each)."""
@@ -226,4 +229,6 @@ def train(
         note = learner.restore(resume_from.arrays, resume_from.counters)
         if note is not None:
             warnings.warn(f"resuming from {note}", RuntimeWarning, stacklevel=2)
-    return run_loop(learner, config, hooks, resumed=resume_from is not None)
+    ranks = Ranks.current()
+    agree = None if ranks.world == 1 else ranks.agree
+    return run_loop(learner, config, hooks, resumed=resume_from is not None, agree=agree)

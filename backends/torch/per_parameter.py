@@ -20,6 +20,9 @@ sum of the copies' losses gives every copy its own gradient, and the optimisers 
 so copies stay independent. :class:`CopyStep` is written for any leading axes, so the same
 function also runs for one copy under ``torch.func.vmap``; batched matmuls measured faster
 (``benchmarks/backends.py --vmap``), so the learner uses them.
+
+Over several ``torchrun`` ranks each computes a contiguous block of the copies and an all-gather
+joins their inner critics (:mod:`backends.torch.distributed`).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from backends import core
 from backends.core import count_parameters
 from backends.torch import draws as draw_lib
 from backends.torch import networks, objective, optim, runtime, steps
+from backends.torch.distributed import Ranks
 from backends.torch.networks import CANDIDATE_FEATURES
 from backends.torch.objective import Problem
 from backends.torch.state import State
@@ -167,6 +171,9 @@ class PerParameter:
             optim.Schedule(pp.copy_lr),
             pp.critic_lr,
         )
+        # Over several ranks, this one computes the copies of its block (padding included).
+        self.ranks = Ranks.current()
+        self.block = None if self.ranks.world == 1 else self.ranks.block_indices(self.n_copies)
         self.copy_step = runtime.compiled(self.copy_rule)
         self.pathwise_gradient = runtime.compiled(PathwiseGradient(problem))
         self.cand = torch.zeros(CANDIDATE_FEATURES)
@@ -216,22 +223,32 @@ class PerParameter:
         Trains ``self.kappa``; returns the per-step, per-copy mean candidate reward and
         antithetic slope (``[steps, copies]``).
         """
+        block = self.block
+        kappa, directions, side_directions = self.kappa, self.directions, self.side_directions
+        if block is not None:
+            kappa, directions = kappa.index_select(0, block), directions.index_select(0, block)
+            side_directions = side_directions.index_select(0, block)
+            draws = {name: value.index_select(1, block) for name, value in draws.items()}
+        copies = kappa.shape[0]
         names = networks.trainable_names(state.nets)
-        params = networks.stack_copies(networks.flatten(state.nets, names), self.n_copies)
-        kl_params = networks.stack_copies(
-            networks.flatten(state.nets, ("kl_critic",)), self.n_copies
-        )
+        params = networks.stack_copies(networks.flatten(state.nets, names), copies)
+        kl_params = networks.stack_copies(networks.flatten(state.nets, ("kl_critic",)), copies)
         opt = optim.init(params, self.pp.copy_optimizer)
         kl_opt = optim.init(kl_params, self.pp.copy_optimizer)
         rows = []
         for index in range(draws["u"].shape[0]):
-            params, kl_params, opt, kl_opt, self.kappa, metrics = self.copy_step(
-                params, kl_params, opt, kl_opt, self.kappa, self.directions,
-                self.side_directions, state.theta, state.log_side, state.replay.a,
+            params, kl_params, opt, kl_opt, kappa, metrics = self.copy_step(
+                params, kl_params, opt, kl_opt, kappa, directions,
+                side_directions, state.theta, state.log_side, state.replay.a,
                 state.replay.s_n, state.obs_stats, draw_lib.at(draws, index),
             )
             rows.append(metrics)
-        return {name: torch.stack([row[name] for row in rows]) for name in rows[0]}
+        metrics = {name: torch.stack([row[name] for row in rows]) for name in rows[0]}
+        if block is None:
+            self.kappa = kappa
+            return metrics
+        self.kappa = self.ranks.gather(kappa, self.n_copies)
+        return {name: self.ranks.gather(value, self.n_copies, 1) for name, value in metrics.items()}
 
     def update(self, state: State, draws: dict[str, draw_lib.Draws]) -> steps.Metrics:
         """Shared reward functions, copies, inner critics, then one step of the skillset."""

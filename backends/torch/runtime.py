@@ -42,10 +42,14 @@ def configure_threads() -> int:
     return threads
 
 
-def describe_devices() -> str:
-    """The devices torch trains on, for the record: e.g. ``1 x cpu (1 thread)``."""
+def describe_devices(processes: int = 1) -> str:
+    """The devices torch trains on, for the record: e.g. ``1 x cpu (1 thread)``, or
+    ``2 x cpu (2 processes, 1 thread each)`` over ``torchrun`` ranks."""
     threads = torch.get_num_threads()
-    return f"1 x cpu ({threads} thread{'s' if threads != 1 else ''})"
+    plural = "s" if threads != 1 else ""
+    if processes == 1:
+        return f"1 x cpu ({threads} thread{plural})"
+    return f"{processes} x cpu ({processes} processes, {threads} thread{plural} each)"
 
 
 def compile_enabled() -> bool:
