@@ -9,7 +9,7 @@ environment's preset, ``--algo``, ``--seed``, the report's budget for that algor
 
 Outputs in ``<out>``: ``table.md`` (mean and standard deviation of nats over seeds, with the skills
 executed and primitive steps beside each entry, and the interactions each algorithm needed to
-reach the nats of the other), ``results.json`` (every run's numbers) and
+reach the highest level every seed of both reached), ``results.json`` (every run's numbers) and
 ``nats-vs-interactions.png`` (quick-evaluation nats during training and the final evaluation,
 against skills executed on a log scale, mean and standard deviation over seeds per algorithm).
 """
@@ -33,7 +33,7 @@ ALGO_ORDER = ("opeb", "eb", "vic", "gcrl")
 ALGO_TITLES = {"opeb": "OPEB", "eb": "EB", "vic": "VIC", "gcrl": "GCRL"}
 # The report's default budgets: small enough for the 3-seed four-rooms report to finish on two
 # loaded CPU cores (README, "Baselines and the Table-1 report"); --updates ALGO=N changes them.
-REPORT_UPDATES = {"opeb": 500, "eb": 60, "vic": 500, "gcrl": 500}
+REPORT_UPDATES = {"opeb": 500, "eb": 150, "vic": 500, "gcrl": 500}
 QUICK_EVALS_PER_RUN = 4
 QUICK_EVAL_SAMPLES = 5000
 
@@ -222,6 +222,11 @@ def skills_to_reach(runs: list[RunResult], level: float) -> float | None:
     return float(np.mean(reached))
 
 
+def best_nats(run: RunResult) -> float:
+    """The highest nats a run showed: its quick evaluations and its final evaluation."""
+    return max([run.nats, *(nats for _, nats in run.curve)])
+
+
 def _count(value: float) -> str:
     for size, suffix in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
         if value >= size:
@@ -267,15 +272,13 @@ def _ratio_lines(groups: dict[tuple[str, str], list[RunResult]], envs: list[str]
         opeb = groups.get((env, "opeb"))
         if not opeb:
             continue
-        opeb_nats = mean_std([run.nats for run in opeb])[0]
         opeb_skills = float(np.mean([run.skills_executed for run in opeb]))
         for algo in ALGO_ORDER[1:]:
             other = groups.get((env, algo))
             if not other:
                 continue
-            other_nats = mean_std([run.nats for run in other])[0]
             other_skills = float(np.mean([run.skills_executed for run in other]))
-            level = min(opeb_nats, other_nats)
+            level = min(best_nats(run) for run in [*opeb, *other])
             mine, theirs = skills_to_reach(opeb, level), skills_to_reach(other, level)
             text = (
                 f"- `{env}`, {ALGO_TITLES[algo]} / OPEB skills executed in training: "
@@ -283,7 +286,7 @@ def _ratio_lines(groups: dict[tuple[str, str], list[RunResult]], envs: list[str]
             )
             if mine is not None and theirs is not None:
                 text += (
-                    f"; to first reach {level:.2f} nats (the lower final mean): "
+                    f"; to first reach {level:.2f} nats (reached by every seed of both): "
                     f"{_count(theirs)} / {_count(mine)} = {theirs / mine:.3g}"
                 )
             lines.append(text + ".")

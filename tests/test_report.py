@@ -47,7 +47,7 @@ def test_skills_to_reach_reads_the_curve_and_the_final_evaluation() -> None:
     assert report.skills_to_reach(runs, 4.9) == pytest.approx(400.0)
     assert report.skills_to_reach(runs, 5.1) is None
     table = report.table_markdown([*runs, result("opeb", 0, 4.5, 50, [(10, 2.0), (30, 4.5)])])
-    assert "to first reach 4.50 nats (the lower final mean): 150 / 30 = 5." in table
+    assert "to first reach 4.50 nats (reached by every seed of both): 150 / 30 = 5." in table
 
 
 def test_update_budgets_parse_and_refuse_bad_input() -> None:
