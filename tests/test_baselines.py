@@ -181,3 +181,15 @@ def test_resume_refuses_another_algo_and_torch_refuses_baselines(runner, tmp_pat
     assert "JAX backend only" in result.output and not fresh.exists()
     result = runner.invoke(app, ["train", "--algo", "dqn", "--out", str(fresh)])
     assert result.exit_code == 2 and "algo" in result.output and not fresh.exists()
+
+
+def test_every_preset_builds_every_baseline() -> None:
+    import presets
+    from backends.jax.baselines import BASELINES, make_algorithm
+    from opeb_cli.resolve import resolve_config
+
+    for preset in presets.names():
+        for algo in BASELINES:
+            config = resolve_config(None, preset, None, [], None, "jax", algo)
+            algorithm = make_algorithm(config)
+            assert algorithm.skills_per_update > 0 and algorithm.n_theta > 0
