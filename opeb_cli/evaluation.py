@@ -26,7 +26,7 @@ from environments import Environment
 
 BATCH = 512
 EVAL_EVERY = 200
-FIT_STEPS = 4000
+FIT_STEPS = 8000
 QUICK_FIT_STEPS = 2000
 QUICK_BATCH = 512
 SPLIT = (0.7, 0.1, 0.2)
