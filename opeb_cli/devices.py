@@ -92,7 +92,8 @@ def split_lines(config: Config, preset: str, parts: int, part_name: str) -> list
     ]
     if padded != copies:
         lines.append(
-            f"padded to {padded:,} ({padded - copies} padding copies, whose results are dropped)"
+            f"padded to {padded:,} ({padded - copies} padding "
+            f"cop{'y' if padded - copies == 1 else 'ies'}, whose results are dropped)"
         )
     for index, (start, stop) in enumerate(copy_blocks(copies, parts)):
         pad = padded // parts - (stop - start)

@@ -124,7 +124,7 @@ def test_devices_reports_torch_ranks_from_world_size(monkeypatch: pytest.MonkeyP
     result = CliRunner().invoke(app, ["devices", "--backend", "torch"])
     assert result.exit_code == 0, result.output
     assert "world size (ranks): 3" in result.output
-    assert "padded to 492 (1 padding copies" in result.output
+    assert "padded to 492 (1 padding copy," in result.output
     assert "rank 2: copies 328-490 (163 + 1 padding)" in result.output
 
 
