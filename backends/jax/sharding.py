@@ -61,22 +61,18 @@ class CopiesMesh:
         the values must be the same in every process, as they are for the same seed)."""
         return jax.device_put(jax.tree_util.tree_map(np.asarray, tree), self.replicated)
 
-    def over_copies(self, fn: Callable, copy_args: int, copy_axis_of_out: int = 0) -> Callable:
-        """``fn`` run per device on its block of copies.
-
-        The first ``copy_args`` arguments carry the copies on axis 0 (the keys may carry a
-        leading steps axis: they are laid out on axis 1, see :func:`key_spec`), the rest are
-        replicated; every output carries the copies on axis ``copy_axis_of_out``.
-        """
+    def over_copies(self, fn: Callable, copy_args: int) -> Callable:
+        """``fn`` run per device on its block of copies: its first ``copy_args`` arguments and
+        every output carry the copies on axis 0 (split over the mesh), the other arguments are
+        replicated."""
         copies = PartitionSpec(AXIS)
-        out = PartitionSpec(*([None] * copy_axis_of_out), AXIS)
 
         def wrapped(*args):
             specs = tuple(
                 copies if index < copy_args else PartitionSpec() for index in range(len(args))
             )
             return jax.shard_map(
-                fn, mesh=self.mesh, in_specs=specs, out_specs=out, check_vma=False
+                fn, mesh=self.mesh, in_specs=specs, out_specs=copies, check_vma=False
             )(*args)
 
         return wrapped
