@@ -128,6 +128,7 @@ def test_devices_reports_torch_ranks_from_world_size(monkeypatch: pytest.MonkeyP
     assert "rank 2: copies 328-490 (163 + 1 padding)" in result.output
 
 
+@pytest.mark.slow
 def test_one_update_on_four_devices_equals_the_single_device_update(tmp_path: Path) -> None:
     pytest.importorskip("jax")
     import json
