@@ -115,7 +115,12 @@ class Learner:
         self.key = self._place(self.key)
         self._finite_names, self._all_finite = state_io.make_finite_check(self.state)
         self._act = self._jit(self._act_fn)
-        self._execute = self._jit(self.env.execute)
+        # A host-only environment (the Gymnasium adapter) runs outside jit, on the host.
+        self._execute = (
+            (lambda a, noise: self._place(self.env.execute(a, noise)))
+            if self.env.host_only
+            else self._jit(self.env.execute)
+        )
         self._store_and_measure = self._jit(self._store_and_measure_fn)
 
     def _place(self, tree: Any) -> Any:
