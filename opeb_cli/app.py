@@ -232,7 +232,6 @@ def evaluate(
         "primitive_steps": counters.get("primitive_steps"),
         "train_seconds": counters.get("train_seconds"),
         "backend": ckpt.meta.get("backend"),
-        "algo": ckpt.meta.get("algo", "opeb"),
         "eval_backend": backend,
         "devices": counters.get("devices"),
         "env": skillset.env.name,

@@ -119,7 +119,6 @@ def test_baseline_trains_counts_its_rollouts_and_is_evaluated(
     evaluated = runner.invoke(app, ["eval", str(out), "--samples", "400", "--json"])
     assert evaluated.exit_code == 0, evaluated.output
     report = json.loads(evaluated.output)
-    assert report["algo"] == algo
     assert report["skills_executed"] == counters["skills_executed"]
     assert report["primitive_steps"] == counters["primitive_steps"]
     assert np.isfinite(report["nats"])
