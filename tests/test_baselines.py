@@ -90,14 +90,8 @@ def test_greedy_actions_match_what_the_evaluation_runs(make_checkpoint) -> None:
     np.testing.assert_allclose(mine, skillset.actions(z), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize(
-    "algo",
-    [
-        "vic",
-        pytest.param("gcrl", marks=pytest.mark.slow),
-        pytest.param("eb", marks=pytest.mark.slow),
-    ],
-)
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["vic", "gcrl", "eb"])
 def test_baseline_trains_counts_its_rollouts_and_is_evaluated(
     algo: str, runner, tmp_path: Path
 ) -> None:
@@ -139,6 +133,7 @@ def test_vic_checkpoint_decodes_through_its_posterior_and_gcrl_leaves_it_out(
         assert np.isnan(skillset.decode_actions(skillset.actions(decoded * 0), rng)).all()
 
 
+@pytest.mark.slow
 def test_rig_learns_a_vae_on_the_image_task(runner, tmp_path: Path) -> None:
     out = tmp_path / "rig"
     result = runner.invoke(app, train_args("gcrl", out, 2, env="qr-nav"))

@@ -84,7 +84,10 @@ def test_report_gathers_run_folders_and_writes_table_data_and_plot(runner, tmp_p
     assert "| `four-rooms` | 6.00 ± 0.50 (1k skills, 5k steps, 2 seeds) | 1.00 ± 0.50 (40k" in table
     data = json.loads((out / "results.json").read_text())
     assert sorted((row["algo"], row["seed"]) for row in data) == [
-        ("opeb", 0), ("opeb", 1), ("vic", 0), ("vic", 1)
+        ("opeb", 0),
+        ("opeb", 1),
+        ("vic", 0),
+        ("vic", 1),
     ]
     assert data[0]["curve"] == [[500, pytest.approx(data[0]["nats"] / 2)]]
     png = (out / "nats-vs-interactions.png").read_bytes()
