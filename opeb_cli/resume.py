@@ -3,10 +3,10 @@
 A resumed run takes its config from the checkpoint. Only ``budget.*`` (to extend a run, e.g.
 ``--set budget.updates=4000``; a longer budget also stretches a decaying step size from there on),
 ``logging.*`` (how often to log, evaluate and checkpoint) and ``backend`` (``--backend torch``
-continues a JAX run under torch from the same arrays; the random stream then restarts from the
-run's key) may change. ``--env``, ``--seed`` and ``--set`` values equal to the run's are
-accepted; any other change is refused with
-one line naming the key, as are ``--preset``, ``--config`` and ``--out``, which would rebuild the
+continues a JAX run under torch from the same arrays, ``--backend jax`` a torch run under JAX;
+the random stream then restarts from the run's random state) may change. ``--env``, ``--seed``
+and ``--set`` values equal to the run's are accepted; any other change is refused with one line
+naming the key, as are ``--preset``, ``--config`` and ``--out``, which would rebuild the
 config or move the run. Everything is checked before a file is touched.
 
 Preparing the folder: ``metrics.jsonl`` loses every record newer than the checkpoint (and a line
@@ -98,11 +98,13 @@ def plan_resume(
     except ValidationError as error:
         problem = describe_validation_error(error)
         raise CheckpointError(f"{where}: its config does not fit this opeb: {problem}") from None
-    if old.env not in environments.names():
+    try:
+        environments.get_environment(old.env)
+    except environments.UnknownEnvironmentError as error:
         raise CheckpointError(
-            f"{where} is a checkpoint of environment {old.env!r}, which this opeb does not have "
-            f"(it has: {', '.join(environments.names())})"
-        )
+            f"{where} is a checkpoint of environment {old.env!r}, which cannot be built here: "
+            f"{error}"
+        ) from None
     if checkpoint.meta.get("env", old.env) != old.env:
         raise CheckpointError(
             f"{where} is inconsistent: its env is {checkpoint.meta.get('env')!r}, "

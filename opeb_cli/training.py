@@ -17,6 +17,7 @@ import inspect
 import json
 import math
 import os
+import re
 import signal
 import threading
 import time
@@ -73,7 +74,9 @@ def default_run_dir(config: Config) -> Path:
     A baseline's run is named after its algorithm instead: ``<env>-<algo>-<time>``.
     """
     method = config.estimator if config.algo == "opeb" else config.algo
-    stem = f"{config.env}-{method}-{datetime.now():%Y%m%d-%H%M%S}"
+    # An outside environment's spec (gym:ID?key=value) becomes a plain folder name.
+    env = re.sub(r"[^A-Za-z0-9._-]+", "-", config.env).strip("-")
+    stem = f"{env}-{method}-{datetime.now():%Y%m%d-%H%M%S}"
     path, index = runs_root() / stem, 2
     while path.exists():
         path, index = runs_root() / f"{stem}-{index}", index + 1

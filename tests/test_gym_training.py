@@ -42,3 +42,19 @@ def test_a_backend_trains_on_a_gymnasium_environment_and_counts_every_step(
     assert samples.s_n.shape == (100, 3) and np.all(np.isfinite(samples.s_n))
     assert len(np.unique(samples.s_n[:, 2])) > 50  # distinct skills end in distinct states
 
+    resumed = runner.invoke(
+        app, ["train", "--resume", str(out), "--set", f"budget.updates={UPDATES + 1}"]
+    )
+    assert resumed.exit_code == 0, resumed.output
+    assert load_checkpoint(out).counters["skills_executed"] == (UPDATES + 1) * SKILLS
+
+
+def test_the_default_run_folder_of_a_spec_is_a_plain_name(monkeypatch, tmp_path) -> None:
+    from opeb_cli.resolve import resolve_config
+    from opeb_cli.training import default_run_dir
+
+    monkeypatch.setenv("OPEB_RUNS_DIR", str(tmp_path))
+    config = resolve_config(PENDULUM, "smoke", None, [], None, None)
+    name = default_run_dir(config).name
+    assert name.startswith("gym-Pendulum-v1-n-3-skill_dim-1-pathwise-"), name
+    assert not set(name) & set("?&=:/")

@@ -33,7 +33,12 @@ from backends.torch import learner as torch_learner  # noqa: E402
 from backends.torch.state import State  # noqa: E402
 from opeb_cli import evaluation  # noqa: E402
 from opeb_cli.app import app  # noqa: E402
-from opeb_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint  # noqa: E402
+from opeb_cli.checkpoint import (  # noqa: E402
+    Checkpoint,
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+)
 from opeb_cli.config import Config  # noqa: E402
 
 RTOL, ATOL = 2e-4, 2e-5
@@ -310,6 +315,54 @@ def test_a_jax_run_resumes_under_torch_and_its_next_update_agrees(
     assert_close_arrays(jl.arrays(), {
         name: value for name, value in tl.arrays().items() if name != "state.rng_key"
     })
+
+
+@pytest.mark.parametrize("estimator", ["pathwise", "per-parameter"])
+def test_a_torch_run_resumes_under_jax_and_its_next_update_agrees(
+    jax_learners, estimator: str
+) -> None:
+    """The other direction: a torch checkpoint (torch's generator state) continues in JAX."""
+    jl, start = jax_learners[estimator]
+    jl.state, key_before = start, jl.key
+    counters = {"updates": 1, "skills_executed": 64, "primitive_steps": 320, "train_seconds": 2.0}
+    tl = torch_learner.Learner(jl.config)
+    tl.restore(jl.arrays(), counters)
+
+    def draws_for(key):
+        if estimator == "pathwise":
+            return jax_pathwise_draws(jl, key)
+        return jax_per_parameter_draws(jl, key, tl.estimator.n_copies)
+
+    tl.estimator.update(tl.state, draws_for(jax.random.PRNGKey(34)))
+    arrays = tl.arrays()
+    assert arrays["state.rng_key"].dtype == np.uint8
+    try:
+        note = jl.restore(arrays, counters)
+        assert note is not None and "derived" in note
+        assert jl.key.dtype == jnp.uint32 and jl.key.shape == (2,)
+        restored = jl.arrays()
+        assert set(restored) == set(arrays)
+        for name, value in arrays.items():
+            if name != "state.rng_key":
+                np.testing.assert_array_equal(restored[name], value, err_msg=name)
+        assert jl.counters["updates"] == 1 and jl.counters["train_seconds"] == 2.0
+        key = jax.random.PRNGKey(35)
+        draws = draws_for(key)
+        jl.state, jax_metrics = jl.update(jl.state, key)
+        assert_close_metrics(jax_metrics, tl.estimator.update(tl.state, draws))
+        assert_close_arrays(jl.arrays(), {
+            name: value for name, value in tl.arrays().items() if name != "state.rng_key"
+        })
+    finally:
+        jl.state, jl.key = start, key_before
+
+
+def test_a_checkpoint_without_a_usable_random_state_is_refused_by_jax(jax_learners) -> None:
+    jl, start = jax_learners["pathwise"]
+    arrays = {**jl.arrays(), "state.rng_key": np.zeros((3,), np.float32)}
+    with pytest.raises(CheckpointError, match="neither a JAX key"):
+        jl.restore(arrays, {"updates": 0})
+    jl.state = start
 
 
 def test_a_jax_run_folder_resumes_under_torch_from_the_command_line(

@@ -12,7 +12,9 @@ and continues exactly as the uninterrupted run would.
 
 from __future__ import annotations
 
+import hashlib
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -136,17 +138,17 @@ class Learner:
     def n_theta(self) -> int:
         return count_parameters(self.problem.policy_sizes)
 
-    def restore(self, arrays: dict[str, np.ndarray], counters: dict[str, Any]) -> None:
-        """Continue from a checkpoint's arrays and counters (raises ``CheckpointError``)."""
+    def restore(self, arrays: dict[str, np.ndarray], counters: dict[str, Any]) -> str | None:
+        """Continue from a checkpoint's arrays and counters (raises ``CheckpointError``).
+
+        Returns a note when the random state could not be carried over (a torch run's generator
+        state: the key is then derived from it, deterministic but another stream).
+        """
         self.state = self._place(state_io.arrays_to_state(self.state, arrays))
-        key = arrays.get(RNG_KEY)
-        if key is None or key.shape != self.key.shape or key.dtype != self.key.dtype:
-            raise CheckpointError(
-                f"the checkpoint lacks a JAX random key {RNG_KEY!r} (uint32[2]): it can be "
-                "evaluated but not resumed"
-            )
+        key, note = key_from_checkpoint(arrays.get(RNG_KEY))
         self.key = self._place(jnp.asarray(key))
         restore_counters(self.counters, counters)
+        return note
 
     def _next_key(self) -> jax.Array:
         self.key, key = jax.random.split(self.key)
@@ -258,8 +260,33 @@ def train(
     """Train until the update budget is spent or the hooks ask to stop; from ``resume`` if given."""
     learner = Learner(config)
     if resume is not None:
-        learner.restore(resume.arrays, resume.counters)
+        note = learner.restore(resume.arrays, resume.counters)
+        if note is not None:
+            warnings.warn(f"resuming from {note}", RuntimeWarning, stacklevel=2)
     return run_loop(learner, config, hooks, resumed=resume is not None, agree=agree_on_stop())
+
+
+def key_from_checkpoint(key: np.ndarray | None) -> tuple[np.ndarray, str | None]:
+    """The JAX key (uint32 ``[2]``) to continue from a checkpoint's ``state.rng_key``.
+
+    A JAX run's key continues as it is. A torch run's generator state (uint8) cannot become the
+    stream JAX would have drawn, so the key is the first 8 bytes of its SHA-256, with a note.
+    """
+    if key is None:
+        raise CheckpointError(
+            f"the checkpoint lacks {RNG_KEY!r}, the random state: it can be evaluated but not "
+            "resumed"
+        )
+    if key.dtype == np.uint32 and key.shape == (2,):
+        return np.asarray(key), None
+    if key.dtype == np.uint8 and key.ndim == 1:
+        digest = hashlib.sha256(np.ascontiguousarray(key).tobytes()).digest()
+        derived = np.frombuffer(digest[:8], dtype=np.uint32).copy()
+        return derived, "a torch generator state: the JAX key is derived from it"
+    raise CheckpointError(
+        f"checkpoint array {RNG_KEY!r} is {key.dtype}{list(key.shape)}: neither a JAX key "
+        "(uint32[2]) nor torch's generator state"
+    )
 
 
 def agree_on_stop() -> Callable[[bool], bool] | None:
