@@ -34,6 +34,7 @@ from opeb_cli.training import (
     RunDirError,
     TrainingFailed,
     TrainingInterrupted,
+    check_run_dir,
     default_run_dir,
     follow_training,
     jsonable,
@@ -186,6 +187,8 @@ def train(
     check_backend(config)
     learner = backends.get_backend(config.backend)
     run_dir = out if out is not None else default_run_dir(config)
+    # Every process checks before they meet: afterwards process 0 creates the folder.
+    check_run_dir(run_dir)
     if _join_processes(config.backend, *flags):
         run_training(config, learner, run_dir, Console())
     else:

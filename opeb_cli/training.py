@@ -262,9 +262,11 @@ class FollowerHooks:
 def follow_training(
     config: Config, backend: Backend, out_dir: Path, resume: ResumePlan | None = None
 ) -> None:
-    """Train as a process other than 0 of a run of several: the same updates, no files."""
-    if resume is None:
-        check_run_dir(out_dir)
+    """Train as a process other than 0 of a run of several: the same updates, no files.
+
+    ``out_dir`` was checked before the processes met (``opeb train``); process 0 has created it
+    since, so it is not checked again here.
+    """
     hooks = FollowerHooks(config)
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, hooks.interrupt) if in_main_thread else None
