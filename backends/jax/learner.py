@@ -77,8 +77,8 @@ def make_problem(config: Config, env: Environment) -> objective.Problem:
     )
 
 
-def _noise(env: Environment, key: jax.Array, batch: int) -> dict[str, jax.Array]:
-    """The environment's declared noise, drawn with a JAX key."""
+def draw_noise(env: Environment, key: jax.Array, batch: int) -> dict[str, jax.Array]:
+    """The environment's declared noise for ``batch`` skills, drawn with a JAX key."""
     out = {}
     for (name, spec), k in zip(env.noise.items(), jax.random.split(key, len(env.noise))):
         shape = (batch, *spec.shape)
@@ -210,7 +210,7 @@ class Learner:
                 f"update {self.counters['updates'] + 1}: the policy's actions are not finite "
                 f"({error})"
             ) from None
-        noise = _noise(self.env, self._next_key(), a.shape[0])
+        noise = draw_noise(self.env, self._next_key(), a.shape[0])
         s_n, _ = self._execute(a, noise)
         if not bool(jnp.all(jnp.isfinite(s_n))):
             raise NonFiniteTrainingError(

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from backends import core
 from backends.jax import networks
+from backends.jax.learner import draw_noise
 from environments import Environment
 from opeb_cli.config import Config, policy_sizes_of, policy_start_input
 
@@ -67,20 +68,6 @@ class Policy:
     def actions(self, theta: jax.Array, z: jax.Array) -> jax.Array:
         """The greedy actions, identical to what :class:`opeb_cli.skillset.Skillset` computes."""
         return self.squash(self.outputs(theta, z))
-
-
-def draw_noise(env: Environment, key: jax.Array, batch: int) -> dict[str, jax.Array]:
-    """The environment's declared noise for ``batch`` skills, drawn with a JAX key."""
-    out = {}
-    for (name, spec), k in zip(env.noise.items(), jax.random.split(key, len(env.noise))):
-        shape = (batch, *spec.shape)
-        if spec.kind == "normal":
-            out[name] = jax.random.normal(k, shape)
-        elif spec.kind == "uniform":
-            out[name] = jax.random.uniform(k, shape)
-        else:
-            out[name] = jax.random.randint(k, shape, 0, spec.high)
-    return out
 
 
 def execute(env: Environment, a: jax.Array, key: jax.Array) -> jax.Array:

@@ -21,12 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from backends.jax import state as state_io
+from backends.jax.learner import key_from_checkpoint
+from backends.loop import restore_counters, run_loop
 from backends.protocol import ResumeState, TrainingHooks
 from environments import Environment, get_environment
-from opeb_cli.checkpoint import RNG_KEY, CheckpointError
+from opeb_cli.checkpoint import RNG_KEY
 from opeb_cli.config import Config
-
-COUNTED = (("updates", int), ("skills_executed", int), ("primitive_steps", int))
 
 
 class NonFiniteTrainingError(FloatingPointError):
@@ -78,18 +78,9 @@ class BaselineLearner:
     def restore(self, arrays: dict[str, np.ndarray], counters: dict[str, Any]) -> None:
         """Continue from a checkpoint's arrays and counters (raises ``CheckpointError``)."""
         self.state = state_io.arrays_to_state(self.state, arrays)
-        key = arrays.get(RNG_KEY)
-        if key is None or key.shape != self.key.shape or key.dtype != self.key.dtype:
-            raise CheckpointError(
-                f"the checkpoint lacks a JAX random key {RNG_KEY!r} (uint32[2]): it can be "
-                "evaluated but not resumed"
-            )
+        key, _ = key_from_checkpoint(arrays.get(RNG_KEY))
         self.key = jnp.asarray(key)
-        for name, kind in (*COUNTED, ("train_seconds", float)):
-            value = counters.get(name)
-            if not isinstance(value, int | float) or isinstance(value, bool):
-                raise CheckpointError(f"the checkpoint's counters lack {name!r}")
-            self.counters[name] = kind(value)
+        restore_counters(self.counters, counters)
 
     def step(self) -> dict[str, float]:
         """One update (its rollouts included); returns its metrics, or raises on non-finite."""
@@ -127,24 +118,4 @@ def run(
     learner = BaselineLearner(config, algorithm)
     if resume is not None:
         learner.restore(resume.arrays, resume.counters)
-    log = config.logging
-    started = time.perf_counter()
-    seconds_before = learner.counters["train_seconds"]
-    checkpointed = learner.counters["updates"] if resume is not None else None
-    while learner.counters["updates"] < config.budget.updates:
-        metrics = learner.step()
-        learner.counters["train_seconds"] = seconds_before + time.perf_counter() - started
-        done = learner.counters["updates"]
-        record: dict[str, Any] = {}
-        if done % log.quick_eval_every == 0:
-            record.update(hooks.quick_eval(learner.arrays()))
-        if done % log.log_every == 0 or record or done == config.budget.updates:
-            hooks.record({**learner.counters, "n_theta": learner.n_theta, **metrics, **record})
-        if done % log.checkpoint_every == 0:
-            hooks.checkpoint(learner.arrays(), dict(learner.counters))
-            checkpointed = done
-        if hooks.should_stop():
-            break
-    if checkpointed != learner.counters["updates"]:
-        hooks.checkpoint(learner.arrays(), dict(learner.counters))
-    return dict(learner.counters)
+    return run_loop(learner, config, hooks, resumed=resume is not None)
