@@ -22,7 +22,7 @@ import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from array_api_compat import array_namespace
+from array_api_compat import array_namespace, device
 
 LOG_2PI = math.log(2.0 * math.pi)
 LOG_STD_MIN = -9.0
@@ -116,8 +116,9 @@ def spatial_soft_argmax(
     shifted = maps - detach(xp.max(maps, axis=1, keepdims=True))
     weights = xp.exp(shifted)
     weights = weights / xp.sum(weights, axis=1, keepdims=True)
-    xs = xp.linspace(-1.0, 1.0, cols, dtype=maps.dtype)
-    ys = xp.linspace(-1.0, 1.0, rows, dtype=maps.dtype)
+    where = device(maps)  # a GPU tensor's grid must be made on its GPU (None under jax.jit)
+    xs = xp.linspace(-1.0, 1.0, cols, dtype=maps.dtype, device=where)
+    ys = xp.linspace(-1.0, 1.0, rows, dtype=maps.dtype, device=where)
     grid_x = xp.reshape(xp.broadcast_to(xs[None, :], (rows, cols)), (1, rows * cols, 1))
     grid_y = xp.reshape(xp.broadcast_to(ys[:, None], (rows, cols)), (1, rows * cols, 1))
     return xp.concat([xp.sum(weights * grid_x, axis=1), xp.sum(weights * grid_y, axis=1)], axis=-1)

@@ -52,6 +52,11 @@ class Backend(Protocol):
 
     name: str
 
+    def check(self) -> None:
+        """Raise :class:`~backends.BackendUnavailableError` when this process cannot train here
+        (a device setting that names a device the machine lacks); called before anything is
+        written."""
+
     def train(
         self, config: Config, hooks: TrainingHooks, resume: ResumeState | None = None
     ) -> dict[str, Any]:

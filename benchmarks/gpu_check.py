@@ -9,9 +9,10 @@ For each backend it runs ``opeb train --env four-rooms --backend B`` (the preset
 unless ``--updates``) and ``opeb eval --json``, then prints the devices the checkpoint records,
 updates per second (the median of the per-update figures in ``metrics.jsonl``, and all updates
 over the training time) and the nats. It first prints what each framework sees. JAX trains on
-its default device (the GPU when the CUDA wheels are installed); the torch learner runs on the
-CPU on any machine, so its row is a CPU figure beside the GPU one. ``--updates 3 --samples 1000``
-runs the same path in a minute or two on a CPU, to check the script itself.
+its default device (the GPU when the CUDA wheels are installed); the torch learner on its
+default device too (the GPU when torch is a CUDA build and sees one; ``OPEB_TORCH_DEVICE=cpu``
+keeps it on the CPU). ``--updates 3 --samples 1000`` runs the same path in a minute or two on a
+CPU, to check the script itself.
 """
 
 from __future__ import annotations

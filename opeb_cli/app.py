@@ -178,6 +178,7 @@ def train(
             )
         check_backend(plan.config)
         learner = backends.get_backend(plan.config.backend)
+        learner.check()
         if _join_processes(plan.config.backend, *flags):
             run_training(plan.config, learner, plan.run_dir, Console(), resume=plan)
         else:
@@ -186,6 +187,7 @@ def train(
     config = resolve_config(env, preset, config_file, sets or [], seed, backend, algo)
     check_backend(config)
     learner = backends.get_backend(config.backend)
+    learner.check()
     run_dir = out if out is not None else default_run_dir(config)
     # Every process checks before they meet: afterwards process 0 creates the folder.
     check_run_dir(run_dir)

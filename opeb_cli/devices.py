@@ -50,21 +50,35 @@ def jax_report() -> DeviceReport:
 
 
 def torch_report() -> DeviceReport:
-    """torch's ranks: ``WORLD_SIZE`` (set by ``torchrun``), each on the CPU."""
+    """torch's ranks: ``WORLD_SIZE`` (set by ``torchrun``), each on its learner's device."""
     import torch
 
+    from backends.torch.runtime import DEVICE_VARIABLE, training_device
+
     world = int(os.environ.get("WORLD_SIZE", "1") or 1)
-    notes = [
-        "torchrun --nproc_per_node=N opeb train ... starts N ranks on this host (gloo); "
-        "add --nnodes, --node_rank and --rdzv_endpoint for several hosts",
-        "the torch learner's tensors are on the CPU, one thread per rank (OPEB_TORCH_THREADS)",
-    ]
-    if torch.cuda.is_available():
-        notes.append(
-            f"{torch.cuda.device_count()} CUDA device(s) visible, not used: the torch learner "
-            "runs on the CPU"
+    device = training_device()
+    gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if device.type == "cuda":
+        group = "NCCL"
+        devices = [f"cuda:{rank % gpus} (rank {rank})" for rank in range(world)]
+        where = (
+            f"the torch learner's tensors are on the GPU (cuda:LOCAL_RANK; {gpus} visible); "
+            f"{DEVICE_VARIABLE}=cpu keeps them on the CPU"
         )
-    devices = [f"cpu (rank {rank})" for rank in range(world)]
+    else:
+        group = "gloo"
+        devices = [f"cpu (rank {rank})" for rank in range(world)]
+        where = (
+            "the torch learner's tensors are on the CPU, one thread per rank "
+            "(OPEB_TORCH_THREADS)"
+        )
+        if gpus:
+            where += f"; {gpus} CUDA device(s) visible, not used ({DEVICE_VARIABLE})"
+    notes = [
+        f"torchrun --nproc_per_node=N opeb train ... starts N ranks on this host ({group}); "
+        "add --nnodes, --node_rank and --rdzv_endpoint for several hosts",
+        where,
+    ]
     return DeviceReport("torch", torch.__version__, devices, world, "world size (ranks)", notes)
 
 

@@ -11,8 +11,9 @@ Where the processes come from:
   the environment variables ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES`` and
   ``JAX_PROCESS_ID``; then ``jax.distributed.initialize``.
 - **torch**: the same flags, falling back on what ``torchrun`` sets (``MASTER_ADDR`` and
-  ``MASTER_PORT``, ``WORLD_SIZE``, ``RANK``); then ``torch.distributed.init_process_group``
-  (gloo: the torch learner's tensors live on the CPU).
+  ``MASTER_PORT``, ``WORLD_SIZE``, ``RANK``); then ``torch.distributed.init_process_group``:
+  NCCL when the learner's device is a GPU (each rank takes ``cuda:LOCAL_RANK``, see
+  :func:`backends.torch.runtime.training_device`), gloo when it is the CPU.
 
 With neither flags nor variables there is one process and nothing is started.
 """
@@ -100,11 +101,17 @@ def start(backend: str, processes: Processes) -> None:
     if processes.count == 1:
         return
     if backend == "torch":
+        import torch
         import torch.distributed as dist
 
+        from backends.torch.runtime import training_device
+
         if not dist.is_initialized():
+            device = training_device()
+            if device.type == "cuda":
+                torch.cuda.set_device(device)
             dist.init_process_group(
-                "gloo",
+                "nccl" if device.type == "cuda" else "gloo",
                 init_method=f"tcp://{processes.coordinator}",
                 world_size=processes.count,
                 rank=processes.index,

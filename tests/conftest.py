@@ -106,6 +106,9 @@ class FakeBackend:
         self.arrays: dict[str, np.ndarray] = {}
         self.step: Callable[[Any, int], None] = lambda hooks, update: None
 
+    def check(self) -> None:
+        """Nothing to check."""
+
     def train(self, config: Config, hooks: Any, resume: Any = None) -> dict[str, Any]:
         self.seen.append(config)
         counters = {"updates": 0, "skills_executed": 0, "primitive_steps": 0, "train_seconds": 0.0}

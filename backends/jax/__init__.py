@@ -14,6 +14,9 @@ class JaxBackend:
 
     name = "jax"
 
+    def check(self) -> None:
+        """Nothing to check: JAX trains on its default devices."""
+
     def train(
         self, config: Config, hooks: Any, resume: ResumeState | None = None
     ) -> dict[str, Any]:

@@ -21,6 +21,12 @@ class TorchBackend:
 
     name = "torch"
 
+    def check(self) -> None:
+        """Refuse an ``OPEB_TORCH_DEVICE`` this machine does not have."""
+        from backends.torch.runtime import training_device
+
+        training_device()
+
     def train(
         self, config: Config, hooks: Any, resume: ResumeState | None = None
     ) -> dict[str, Any]:

@@ -10,8 +10,9 @@ random inputs of all copies, so its generator and the values of its block are th
 single-process run. The metrics of an update are averaged over the ranks, and rank 0's decision
 to stop is broadcast, so all ranks stop after the same update.
 
-The process group is gloo, started by :mod:`opeb_cli.distributed`: the torch learner's tensors
-live on the CPU.
+The process group, started by :mod:`opeb_cli.distributed`, is NCCL when the ranks' learners live
+on GPUs (one GPU per rank) and gloo when they live on the CPU; every collective here works on
+tensors of the group's device.
 """
 
 from __future__ import annotations
@@ -38,6 +39,13 @@ class Ranks:
             return cls(dist.get_rank(), dist.get_world_size())
         return cls()
 
+    @property
+    def device(self) -> torch.device:
+        """Where the group's collectives take their tensors: this rank's GPU under NCCL."""
+        if self.world > 1 and dist.get_backend() == "nccl":
+            return torch.device("cuda", torch.cuda.current_device())
+        return torch.device("cpu")
+
     def block(self, count: int) -> tuple[int, int]:
         """The copies ``[start, stop)`` this rank owns."""
         return copy_blocks(count, self.world)[self.rank]
@@ -46,7 +54,7 @@ class Ranks:
         """The indices of the copies this rank computes, padding included (padded entries
         repeat real copies, counted from the first, and are dropped by :meth:`gather`)."""
         size = padded_copies(count, self.world) // self.world
-        return (torch.arange(size) + self.rank * size) % count
+        return (torch.arange(size, device=self.device) + self.rank * size) % count
 
     def gather(self, tensor: torch.Tensor, count: int, dim: int = 0) -> torch.Tensor:
         """Every rank's block of ``tensor`` (along ``dim``), in rank order, padding dropped."""
@@ -57,12 +65,14 @@ class Ranks:
     def mean(self, values: dict[str, float]) -> dict[str, float]:
         """``values`` averaged over the ranks (float64)."""
         names = sorted(values)
-        tensor = torch.tensor([values[name] for name in names], dtype=torch.float64)
+        tensor = torch.tensor(
+            [values[name] for name in names], dtype=torch.float64, device=self.device
+        )
         dist.all_reduce(tensor)
         return {name: float(value) / self.world for name, value in zip(names, tensor)}
 
     def agree(self, stop: bool) -> bool:
         """Rank 0's ``stop``, for every rank."""
-        flag = torch.tensor([int(stop)], dtype=torch.int32)
+        flag = torch.tensor([int(stop)], dtype=torch.int32, device=self.device)
         dist.broadcast(flag, 0)
         return bool(flag.item())

@@ -12,6 +12,8 @@ key (``tests/test_parity.py``). Each draw is a dict of tensors whose leading axe
 - a skillset step: ``u`` and ``latent_noise``;
 - a parameter-specific copy's step: a reward-function step plus ``eps`` (``[candidates]``, the
   normalised perturbations of its antithetic candidate pairs).
+
+Every draw is made on the generator's device (the CPU); the learner moves them to its own.
 """
 
 from __future__ import annotations
@@ -39,13 +41,16 @@ def reward_steps(
     def indices(shape: tuple[int, ...]) -> torch.Tensor:
         return replay.sample_indices(generator, shape, recent, recent_fraction)
 
+    host = generator.device
     return {
-        "u": torch.rand(*lead, batch, skill_dim, generator=generator) - 0.5,
-        "latent_noise": torch.randn(*lead, batch, latent_dim, generator=generator),
+        "u": torch.rand(*lead, batch, skill_dim, generator=generator, device=host) - 0.5,
+        "latent_noise": torch.randn(*lead, batch, latent_dim, generator=generator, device=host),
         "replay": indices((*lead, batch)),
-        "kl_noise": torch.randn(*lead, batch, latent_dim, generator=generator),
+        "kl_noise": torch.randn(*lead, batch, latent_dim, generator=generator, device=host),
         "kl_replay": indices((*lead, members, batch)),
-        "kl_critic_noise": torch.randn(*lead, members, batch, latent_dim, generator=generator),
+        "kl_critic_noise": torch.randn(
+            *lead, members, batch, latent_dim, generator=generator, device=host
+        ),
     }
 
 
@@ -53,9 +58,10 @@ def skillset_steps(
     generator: torch.Generator, lead: tuple[int, ...], batch: int, skill_dim: int, latent_dim: int
 ) -> Draws:
     """The draws of skillset steps (or of one reward evaluation) with leading axes ``lead``."""
+    host = generator.device
     return {
-        "u": torch.rand(*lead, batch, skill_dim, generator=generator) - 0.5,
-        "latent_noise": torch.randn(*lead, batch, latent_dim, generator=generator),
+        "u": torch.rand(*lead, batch, skill_dim, generator=generator, device=host) - 0.5,
+        "latent_noise": torch.randn(*lead, batch, latent_dim, generator=generator, device=host),
     }
 
 
@@ -75,7 +81,7 @@ def copy_steps(
     draws = reward_steps(
         generator, replay, lead, batch, skill_dim, latent_dim, members, recent, recent_fraction
     )
-    draws["eps"] = torch.randn(*lead, candidates, generator=generator)
+    draws["eps"] = torch.randn(*lead, candidates, generator=generator, device=generator.device)
     return draws
 
 

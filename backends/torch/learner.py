@@ -8,6 +8,11 @@ the update's random inputs with the run's ``torch.Generator`` and hands them to 
 update, accepted only when every metric, parameter and optimiser state is finite. Metrics,
 quick independent evaluations and checkpoints go through the hooks; a run resumes from a
 checkpoint's full state (:mod:`backends.torch.resume`), written by this backend or by JAX.
+
+The learner's tensors live on one device (:func:`backends.torch.runtime.training_device`: a GPU
+when torch sees one). The run's generator, every random draw and the environment stay on the
+CPU: draws are moved to the device before an update, actions are brought back to execute, so a
+run draws the same numbers wherever it trains.
 """
 
 from __future__ import annotations
@@ -40,16 +45,18 @@ class NonFiniteTrainingError(FloatingPointError):
     """A loss, parameter or environment output became NaN or infinite."""
 
 
-def make_problem(config: Config, env: Environment) -> objective.Problem:
-    """The task's static shape for the objective."""
+def make_problem(
+    config: Config, env: Environment, device: torch.device | str = "cpu"
+) -> objective.Problem:
+    """The task's static shape for the objective, its tensors on ``device``."""
     return objective.Problem(
         policy_sizes=tuple(policy_sizes_of(config, env)),
         policy_activation=config.policy.activation,
         reward_activation=config.reward.activation,
         skill_dim=env.skill_dim,
-        s0=torch.tensor(policy_start_input(env), dtype=torch.float32),
-        action_low=torch.from_numpy(env.action_low),
-        action_high=torch.from_numpy(env.action_high),
+        s0=torch.tensor(policy_start_input(env), dtype=torch.float32, device=device),
+        action_low=torch.tensor(env.action_low, dtype=torch.float32, device=device),
+        action_high=torch.tensor(env.action_high, dtype=torch.float32, device=device),
         kl_pessimism=config.reward.kl_pessimism,
         kl_estimator=config.reward.kl_estimator,
         latent_min_log_std=config.reward.latent_min_log_std,
@@ -62,17 +69,27 @@ def make_problem(config: Config, env: Environment) -> objective.Problem:
 def draw_noise(
     env: Environment, generator: torch.Generator, batch: int
 ) -> dict[str, torch.Tensor]:
-    """The environment's declared noise, drawn with a torch generator."""
+    """The environment's declared noise, drawn with a torch generator (on its device)."""
     out = {}
+    host = generator.device
     for name, spec in env.noise.items():
         shape = (batch, *spec.shape)
         if spec.kind == "normal":
-            out[name] = torch.randn(shape, generator=generator)
+            out[name] = torch.randn(shape, generator=generator, device=host)
         elif spec.kind == "uniform":
-            out[name] = torch.rand(shape, generator=generator)
+            out[name] = torch.rand(shape, generator=generator, device=host)
         else:
-            out[name] = torch.randint(0, spec.high, shape, generator=generator, dtype=torch.int32)
+            out[name] = torch.randint(
+                0, spec.high, shape, generator=generator, dtype=torch.int32, device=host
+            )
     return out
+
+
+def to_device(draws: Any, device: torch.device) -> Any:
+    """An update's draws (nested dicts of tensors) moved to ``device``."""
+    if isinstance(draws, dict):
+        return {name: to_device(value, device) for name, value in draws.items()}
+    return draws.to(device, non_blocking=True)
 
 
 def make_estimator(problem: objective.Problem, config: Config, state: State) -> Any:
@@ -86,20 +103,21 @@ def make_estimator(problem: objective.Problem, config: Config, state: State) -> 
 class Learner:
     """One OPEB training run with the torch backend."""
 
-    def __init__(self, config: Config) -> None:
+    def __init__(self, config: Config, device: torch.device | str | None = None) -> None:
         runtime.configure_threads()
         self.config = config
+        self.device = torch.device(device) if device is not None else runtime.training_device()
         self.env = get_environment(config.env)
-        self.problem = make_problem(config, self.env)
-        self.generator = torch.Generator().manual_seed(config.seed)
+        self.problem = make_problem(config, self.env, self.device)
+        self.generator = torch.Generator(device="cpu").manual_seed(config.seed)
         self.counters: dict[str, Any] = {
             "updates": 0,
             "skills_executed": 0,
             "primitive_steps": 0,
             "train_seconds": 0.0,
-            "devices": runtime.describe_devices(Ranks.current().world),
+            "devices": runtime.describe_devices(Ranks.current().world, self.device),
         }
-        self.state = initial_state(config, self.env, self.generator)
+        self.state = initial_state(config, self.env, self.generator).to(self.device)
         self.estimator = make_estimator(self.problem, config, self.state)
 
     @property
@@ -112,7 +130,7 @@ class Learner:
         Returns a note when the random state could not be carried over (a JAX run's key).
         """
         resume.check_layout(arrays, self.arrays())
-        self.state = State.from_arrays(arrays)
+        self.state = State.from_arrays(arrays, self.device)
         self.estimator.load_state_arrays(self.state, arrays)
         note = resume.restore_generator(self.generator, arrays.get(RNG_KEY))
         restore_counters(self.counters, counters)
@@ -122,17 +140,23 @@ class Learner:
         """Phase 1: execute one batch of skills greedily and store the transitions."""
         state, env = self.state, self.env
         batch = self.config.interaction.skills_per_phase
+        host = self.generator.device
         with torch.no_grad():
-            u = torch.rand(batch, env.skill_dim, generator=self.generator)
-            a = self.problem.actions(state.theta, torch.exp(state.log_side) * (u - 0.5))
+            u = torch.rand(batch, env.skill_dim, generator=self.generator, device=host)
+            a = self.problem.actions(
+                state.theta, torch.exp(state.log_side) * (u.to(self.device) - 0.5)
+            )
+        a_host = a.cpu()
         try:
-            env.validate_actions(a.numpy())
+            env.validate_actions(a_host.numpy())
         except NonFiniteActionError as error:
             raise NonFiniteTrainingError(
                 f"update {self.counters['updates'] + 1}: the policy's actions are not finite "
                 f"({error})"
             ) from None
-        s_n, _ = env.execute(a, draw_noise(env, self.generator, batch))
+        with torch.device(host):  # the environment's own constants are made on the host too
+            s_n, _ = env.execute(a_host, draw_noise(env, self.generator, batch))
+        s_n = s_n.to(self.device)
         if not bool(torch.all(torch.isfinite(s_n))):
             raise NonFiniteTrainingError(
                 f"update {self.counters['updates'] + 1}: {env.name} returned non-finite s_n"
@@ -141,13 +165,14 @@ class Learner:
             std = torch.clamp(torch.std(s_n, dim=0, correction=0), min=1e-2)
             state.obs_stats = (torch.mean(s_n, dim=0), std)
         measured = self._measure(a, s_n)
-        state.replay.add(torch.tensor(env.s0, dtype=torch.float32).expand_as(s_n), a, s_n)
+        s0 = torch.tensor(env.s0, dtype=torch.float32, device=self.device)
+        state.replay.add(s0.expand_as(s_n), a, s_n)
         self.counters["skills_executed"] += batch
         self.counters["primitive_steps"] += batch * env.n_steps
         return measured
 
     def _measure(self, a: torch.Tensor, s_n: torch.Tensor) -> dict[str, float]:
-        cand = torch.zeros(CANDIDATE_FEATURES)
+        cand = torch.zeros(CANDIDATE_FEATURES, device=self.device)
         with torch.no_grad():
             measured = objective.latent_kl(
                 self.problem, self.state.nets, a, s_n, self.state.obs_stats, cand
@@ -164,7 +189,7 @@ class Learner:
         """One interaction phase and one update; returns that update's metrics."""
         started = time.perf_counter()
         measured = self.interact()
-        draws = self.estimator.draw(self.generator, self.state)
+        draws = to_device(self.estimator.draw(self.generator, self.state), self.device)
         metrics = {
             name: float(value) for name, value in self.estimator.update(self.state, draws).items()
         }

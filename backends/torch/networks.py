@@ -7,6 +7,9 @@ so a network moves between backends as named arrays. Every reward network takes,
 input, ``CANDIDATE_FEATURES`` extra inputs describing the candidate skillset it scores; their
 first-layer rows start at zero, so a parameter-specific copy starts as an exact copy.
 
+Weights are drawn on the CPU with the run's generator (so every device starts from the same
+numbers) and moved to the learner's device; checkpoint arrays are read onto a given device.
+
 The forward is written with torch's fused ops (``addmm``/``baddbmm``, ``F.elu``) rather than
 :func:`backends.core.mlp_apply`: the same math, but the core's ELU is four elementwise ops, which
 measured about 2.5x slower per activation in eager torch on this machine.
@@ -60,8 +63,8 @@ def init_mlp(generator: torch.Generator, sizes: list[int], out_scale: float = 1.
         scale = 1.0 / math.sqrt(w_shape[0])
         if index == len(shapes) - 1:
             scale *= out_scale
-        weight = scale * torch.randn(w_shape, generator=generator)
-        layers.append((weight, torch.zeros(b_shape)))
+        weight = scale * torch.randn(w_shape, generator=generator, device=generator.device)
+        layers.append((weight, torch.zeros(b_shape, device=generator.device)))
     return layers
 
 
@@ -134,21 +137,37 @@ def nets_to_arrays(nets: dict[str, Layers]) -> dict[str, np.ndarray]:
     """The networks as the checkpoint's named arrays ``reward.<net>.<i>.weight`` / ``.bias``."""
     arrays: dict[str, np.ndarray] = {}
     for name, layers in nets.items():
-        host = [(w.numpy().copy(), b.numpy().copy()) for w, b in layers]
+        host = [(to_numpy(w), to_numpy(b)) for w, b in layers]
         arrays.update(mlp_to_arrays(host, f"reward.{name}"))
     return arrays
 
 
-def nets_from_arrays(arrays: dict[str, np.ndarray]) -> dict[str, Layers]:
-    """The inverse of :func:`nets_to_arrays`, as float32 tensors."""
+def nets_from_arrays(
+    arrays: dict[str, np.ndarray], device: torch.device | str = "cpu"
+) -> dict[str, Layers]:
+    """The inverse of :func:`nets_to_arrays`, as float32 tensors on ``device``."""
     names = (ENCODER, *NETS) if f"reward.{ENCODER}.0.weight" in arrays else NETS
     return {
         name: [
-            (_tensor(w), _tensor(b)) for w, b in mlp_from_arrays(arrays, f"reward.{name}")
+            (from_numpy(w, device), from_numpy(b, device))
+            for w, b in mlp_from_arrays(arrays, f"reward.{name}")
         ]
         for name in names
     }
 
 
-def _tensor(array: np.ndarray) -> torch.Tensor:
-    return torch.tensor(np.asarray(array, dtype=np.float32))
+def nets_to(nets: dict[str, Layers], device: torch.device) -> dict[str, Layers]:
+    """The networks moved to ``device``."""
+    return {
+        name: [(w.to(device), b.to(device)) for w, b in layers] for name, layers in nets.items()
+    }
+
+
+def from_numpy(array: np.ndarray, device: torch.device | str = "cpu") -> torch.Tensor:
+    """A float32 tensor on ``device`` holding a copy of ``array``."""
+    return torch.tensor(np.asarray(array, dtype=np.float32), device=device)
+
+
+def to_numpy(tensor: torch.Tensor) -> np.ndarray:
+    """A host copy of ``tensor`` (from any device), for a checkpoint."""
+    return tensor.detach().cpu().numpy().copy()

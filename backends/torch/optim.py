@@ -39,11 +39,12 @@ class Schedule:
 
 
 def init(params: list[torch.Tensor], rule: str = "adam") -> AdamState:
-    """A fresh state: no steps taken, zero moments."""
+    """A fresh state: no steps taken, zero moments (on the parameters' device)."""
+    count = torch.zeros((), device=params[0].device)
     if rule == "sgd":
-        return torch.zeros(()), [], []
+        return count, [], []
     return (
-        torch.zeros(()),
+        count,
         [torch.zeros_like(p) for p in params],
         [torch.zeros_like(p) for p in params],
     )

@@ -29,7 +29,7 @@ class SkillsetStep:
     rule: steps.SkillsetRule
 
     def __call__(self, nets, theta, log_side, opts, draws):
-        cand = torch.zeros(CANDIDATE_FEATURES)
+        cand = torch.zeros(CANDIDATE_FEATURES, device=theta.device)
 
         def neg_reward(skillset):
             terms = objective.skillset_reward(
@@ -75,7 +75,7 @@ class Pathwise:
     def load_state_arrays(self, state: State, arrays: dict) -> None:
         """Continue from the optimiser states in a checkpoint's ``state.*`` arrays."""
         self.reward_functions.load_state_arrays(state, arrays)
-        self.skillset_opts = self.rule.load_state_arrays(arrays)
+        self.skillset_opts = self.rule.load_state_arrays(arrays, state.device)
 
     def draw(self, generator: torch.Generator, state: State) -> dict[str, draw_lib.Draws]:
         """The random inputs of one update."""

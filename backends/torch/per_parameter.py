@@ -29,7 +29,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from backends import core
@@ -37,7 +36,7 @@ from backends.core import count_parameters
 from backends.torch import draws as draw_lib
 from backends.torch import networks, objective, optim, runtime, steps
 from backends.torch.distributed import Ranks
-from backends.torch.networks import CANDIDATE_FEATURES
+from backends.torch.networks import CANDIDATE_FEATURES, from_numpy, to_numpy
 from backends.torch.objective import Problem
 from backends.torch.state import State
 from opeb_cli.config import Config
@@ -136,7 +135,7 @@ class PathwiseGradient:
     problem: Problem
 
     def __call__(self, nets, theta, log_side, draws):
-        cand = torch.zeros(CANDIDATE_FEATURES)
+        cand = torch.zeros(CANDIDATE_FEATURES, device=theta.device)
         return torch.func.grad(
             lambda th: objective.skillset_reward(
                 self.problem, nets, th, log_side, draws["u"], draws["latent_noise"], cand
@@ -155,14 +154,16 @@ class PerParameter:
         self.reward_functions = steps.RewardFunctions(problem, config, state)
         self.rule = steps.SkillsetRule.from_config(config, config.policy.optimizer, 1)
         self.skillset_opts = self.rule.init(state.theta, state.log_side)
-        self.scales = torch.cat(
-            [torch.full((self.n_theta,), pp.noise), torch.full((1,), config.skill_side.noise)]
-        )
+        device = self.device = state.device
+        self.scales = torch.cat([
+            torch.full((self.n_theta,), pp.noise, device=device),
+            torch.full((1,), config.skill_side.noise, device=device),
+        ])
         # Row i moves theta_i by noise * eps; the last copy (the skill side) moves log l only.
-        self.directions = pp.noise * torch.eye(self.n_copies, self.n_theta)
-        self.side_directions = torch.zeros(self.n_copies)
+        self.directions = pp.noise * torch.eye(self.n_copies, self.n_theta, device=device)
+        self.side_directions = torch.zeros(self.n_copies, device=device)
         self.side_directions[-1] = config.skill_side.noise
-        self.kappa = torch.zeros(self.n_copies, 3)
+        self.kappa = torch.zeros(self.n_copies, 3, device=device)
         self.copy_rule = CopyStep(
             problem,
             networks.depths(state.nets, networks.trainable_names(state.nets)),
@@ -173,10 +174,12 @@ class PerParameter:
         )
         # Over several ranks, this one computes the copies of its block (padding included).
         self.ranks = Ranks.current()
-        self.block = None if self.ranks.world == 1 else self.ranks.block_indices(self.n_copies)
+        self.block = (
+            None if self.ranks.world == 1 else self.ranks.block_indices(self.n_copies).to(device)
+        )
         self.copy_step = runtime.compiled(self.copy_rule)
         self.pathwise_gradient = runtime.compiled(PathwiseGradient(problem))
-        self.cand = torch.zeros(CANDIDATE_FEATURES)
+        self.cand = torch.zeros(CANDIDATE_FEATURES, device=device)
 
     def moments(self) -> list[torch.Tensor]:
         """Every optimiser moment and the inner critics (for the learner's finite check)."""
@@ -189,14 +192,14 @@ class PerParameter:
         return {
             **self.reward_functions.state_arrays(state),
             **self.rule.state_arrays(self.skillset_opts),
-            "state.kappa": self.kappa.numpy().copy(),
+            "state.kappa": to_numpy(self.kappa),
         }
 
     def load_state_arrays(self, state: State, arrays: dict) -> None:
         """Continue from the optimiser states and inner critics of a checkpoint."""
         self.reward_functions.load_state_arrays(state, arrays)
-        self.skillset_opts = self.rule.load_state_arrays(arrays)
-        self.kappa = torch.tensor(np.asarray(arrays["state.kappa"], dtype=np.float32))
+        self.skillset_opts = self.rule.load_state_arrays(arrays, self.device)
+        self.kappa = from_numpy(arrays["state.kappa"], self.device)
 
     def draw(self, generator: torch.Generator, state: State) -> dict[str, draw_lib.Draws]:
         """The random inputs of one update."""

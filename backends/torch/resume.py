@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from backends.torch import networks, optim
+from backends.torch.networks import from_numpy, to_numpy
 from opeb_cli.checkpoint import RNG_KEY, CheckpointError
 
 
@@ -43,24 +44,29 @@ def optimiser_to_arrays(
     if rule == "adam":
         arrays[f"state.{prefix}.adam.count"] = steps
         for name, first, second in zip(names, mu, nu):
-            arrays[f"state.{prefix}.adam.mu{name}"] = first.numpy().copy()
-            arrays[f"state.{prefix}.adam.nu{name}"] = second.numpy().copy()
+            arrays[f"state.{prefix}.adam.mu{name}"] = to_numpy(first)
+            arrays[f"state.{prefix}.adam.nu{name}"] = to_numpy(second)
     if schedule:
         arrays[f"state.{prefix}.schedule.count"] = steps
     return arrays
 
 
 def optimiser_from_arrays(
-    arrays: dict[str, np.ndarray], prefix: str, rule: str, names: list[str], schedule: bool
+    arrays: dict[str, np.ndarray],
+    prefix: str,
+    rule: str,
+    names: list[str],
+    schedule: bool,
+    device: torch.device | str = "cpu",
 ) -> optim.AdamState:
-    """The inverse of :func:`optimiser_to_arrays`."""
+    """The inverse of :func:`optimiser_to_arrays`, its tensors on ``device``."""
     kind = "adam" if rule == "adam" else "schedule"
     count_name = f"state.{prefix}.{kind}.count"
-    count = torch.tensor(float(_get(arrays, count_name)))
+    count = torch.tensor(float(_get(arrays, count_name)), device=device)
     if rule != "adam":
         return count, [], []
-    mu = [_tensor(_get(arrays, f"state.{prefix}.adam.mu{name}")) for name in names]
-    nu = [_tensor(_get(arrays, f"state.{prefix}.adam.nu{name}")) for name in names]
+    mu = [from_numpy(_get(arrays, f"state.{prefix}.adam.mu{name}"), device) for name in names]
+    nu = [from_numpy(_get(arrays, f"state.{prefix}.adam.nu{name}"), device) for name in names]
     return count, mu, nu
 
 
@@ -119,6 +125,3 @@ def _get(arrays: dict[str, np.ndarray], name: str) -> np.ndarray:
     except KeyError:
         raise CheckpointError(f"the checkpoint lacks the learner-state array {name!r}") from None
 
-
-def _tensor(array: np.ndarray) -> torch.Tensor:
-    return torch.tensor(np.asarray(array, dtype=np.float32))

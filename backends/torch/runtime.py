@@ -1,4 +1,10 @@
-"""How the torch backend runs on this machine: CPU threads, ``torch.compile``, devices reported.
+"""How the torch backend runs on this machine: its device, CPU threads, ``torch.compile``.
+
+``OPEB_TORCH_DEVICE`` names the device the learner's tensors live on (``cpu``, ``cuda``,
+``cuda:1``). Unset, it is the GPU of this process when torch sees one (``cuda:LOCAL_RANK`` under
+``torchrun``, so each rank of a host takes its own GPU) and the CPU otherwise. Random draws are
+always made on the CPU with the run's ``torch.Generator`` and then moved, so a run draws the same
+numbers on any device and its checkpoint's generator state resumes anywhere.
 
 ``OPEB_TORCH_THREADS`` sets torch's intra-op threads (default 1). Measured on the project's
 2-core machine: the update's matmuls are small (batch 64 to 256, 64 wide), so a second thread
@@ -23,6 +29,9 @@ from typing import Any
 
 import torch
 
+from backends import BackendUnavailableError
+
+DEVICE_VARIABLE = "OPEB_TORCH_DEVICE"
 THREADS_VARIABLE = "OPEB_TORCH_THREADS"
 COMPILE_VARIABLE = "OPEB_TORCH_COMPILE"
 DEFAULT_THREADS = 1
@@ -42,9 +51,47 @@ def configure_threads() -> int:
     return threads
 
 
-def describe_devices(processes: int = 1) -> str:
-    """The devices torch trains on, for the record: e.g. ``1 x cpu (1 thread)``, or
-    ``2 x cpu (2 processes, 1 thread each)`` over ``torchrun`` ranks."""
+class DeviceError(BackendUnavailableError):
+    """``OPEB_TORCH_DEVICE`` names a device this machine does not have."""
+
+
+def training_device(environ: dict[str, str] | None = None) -> torch.device:
+    """The device of this process's learner (``OPEB_TORCH_DEVICE``, else its GPU, else CPU)."""
+    environ = os.environ if environ is None else environ
+    local_rank = int(environ.get("LOCAL_RANK", "0") or 0)
+    name = environ.get(DEVICE_VARIABLE, "").strip()
+    if not name:
+        if torch.cuda.is_available():
+            return torch.device("cuda", local_rank % torch.cuda.device_count())
+        return torch.device("cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as error:
+        raise DeviceError(f"{DEVICE_VARIABLE}={name!r} is not a torch device ({error})") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise DeviceError(f"{DEVICE_VARIABLE}={name!r}, but torch sees no CUDA device")
+        if device.index is None:
+            device = torch.device("cuda", local_rank % torch.cuda.device_count())
+        elif device.index >= torch.cuda.device_count():
+            raise DeviceError(
+                f"{DEVICE_VARIABLE}={name!r}, but torch sees {torch.cuda.device_count()} CUDA "
+                "device(s)"
+            )
+    elif device.type != "cpu":
+        raise DeviceError(f"{DEVICE_VARIABLE}={name!r}: the torch backend runs on cpu or cuda")
+    return device
+
+
+def describe_devices(processes: int = 1, device: torch.device | None = None) -> str:
+    """The devices torch trains on, for the record: e.g. ``1 x cpu (1 thread)``,
+    ``2 x cpu (2 processes, 1 thread each)`` over ``torchrun`` ranks, or
+    ``1 x cuda (NVIDIA H100 80GB HBM3)``."""
+    if device is not None and device.type == "cuda":
+        name = torch.cuda.get_device_name(device)
+        if processes == 1:
+            return f"1 x cuda ({name})"
+        return f"{processes} x cuda ({processes} processes, {name})"
     threads = torch.get_num_threads()
     plural = "s" if threads != 1 else ""
     if processes == 1:

@@ -48,7 +48,7 @@ class RewardStep:
     def __call__(self, params, kl_params, opt, kl_opt, theta, log_side, replay_a, replay_s_n,
                  obs_stats, draws):
         problem = self.problem
-        cand = torch.zeros(networks.CANDIDATE_FEATURES)
+        cand = torch.zeros(networks.CANDIDATE_FEATURES, device=theta.device)
         side = torch.exp(log_side)
         a = problem.actions(theta, side * draws["u"])
         a_r, s_r = replay_a[draws["replay"]], replay_s_n[draws["replay"]]
@@ -131,7 +131,9 @@ class RewardFunctions:
         for attribute, prefix, names in self._slots(state):
             setattr(
                 self, attribute,
-                resume.optimiser_from_arrays(arrays, prefix, "adam", names, schedule=False),
+                resume.optimiser_from_arrays(
+                    arrays, prefix, "adam", names, schedule=False, device=state.device
+                ),
             )
 
     def step(self, state: State, draws: draw_lib.Draws) -> Metrics:
@@ -198,10 +200,14 @@ class SkillsetRule:
             "policy_opt", opts[0], self.rule, [""], schedule=True
         ) | resume.optimiser_to_arrays("side_opt", opts[1], "adam", [""], schedule=True)
 
-    def load_state_arrays(self, arrays: dict) -> tuple:
+    def load_state_arrays(self, arrays: dict, device: torch.device | str = "cpu") -> tuple:
         return (
-            resume.optimiser_from_arrays(arrays, "policy_opt", self.rule, [""], schedule=True),
-            resume.optimiser_from_arrays(arrays, "side_opt", "adam", [""], schedule=True),
+            resume.optimiser_from_arrays(
+                arrays, "policy_opt", self.rule, [""], schedule=True, device=device
+            ),
+            resume.optimiser_from_arrays(
+                arrays, "side_opt", "adam", [""], schedule=True, device=device
+            ),
         )
 
     def descend(self, theta, log_side, g_theta, g_side, opts):
