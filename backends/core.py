@@ -72,9 +72,25 @@ def reward(h_z: Array, mean_log_q: Array, mean_kl: Array) -> Array:
     return h_z + mean_log_q - mean_kl
 
 
-def reward_function_objective(mean_log_q: Array, mean_replay_kl: Array) -> Array:
-    """Eq. 7: what the latent model, abstraction and posterior maximise."""
-    return mean_log_q - mean_replay_kl
+def reward_function_objective(
+    mean_log_q: Array, mean_replay_kl: Array, kl_weight: Array | float = 1.0
+) -> Array:
+    """Eq. 7: what the latent model, abstraction and posterior maximise (``kl_weight`` is 1
+    except during the warm-up of :func:`kl_weight`)."""
+    return mean_log_q - kl_weight * mean_replay_kl
+
+
+def kl_weight(steps_taken: Array, warmup_steps: int, start: float) -> Array | float:
+    """The replay KL's weight in Eq. 7 after ``steps_taken`` steps of the shared reward
+    networks: from ``start`` up to 1, linearly over ``warmup_steps`` steps (``reward.kl_warmup_*``).
+
+    A weak start lets the latent model carry information about the actions before the KL to a
+    still-uninformed abstraction pulls it back (the collapse ``docs/algorithm.md`` records).
+    """
+    if warmup_steps <= 0:
+        return 1.0
+    xp = array_namespace(steps_taken)
+    return xp.minimum(start + (1.0 - start) * steps_taken / warmup_steps, 1.0)
 
 
 def mlp_apply(params: MLPParams, x: Array, activation: str = "elu") -> Array:

@@ -94,6 +94,18 @@ class RewardConfig(_Section):
     kl_critics: int = Field(
         4, ge=1, description="KL critics in the ensemble (each fitted to its own replay batch)."
     )
+    kl_warmup_steps: int = Field(
+        0,
+        ge=0,
+        description=(
+            "Steps of the shared reward networks (reward.inner_steps per update) over which the "
+            "replay KL's weight in Eq. 7 rises linearly from kl_warmup_start to 1 (0: 1 from "
+            "the start). The per-parameter copies' fine-tuning keeps weight 1."
+        ),
+    )
+    kl_warmup_start: float = Field(
+        0.1, ge=0, le=1, description="The replay KL's weight in Eq. 7 at the first step."
+    )
     kl_pessimism: float = Field(
         1.0, ge=0, description="The skillset sees mean + this x std of the KL critics' ensemble."
     )

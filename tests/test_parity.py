@@ -176,10 +176,13 @@ def jax_per_parameter_draws(learner, key, n_copies: int) -> dict:
 # --- the comparison ------------------------------------------------------------------------
 
 
-PATHWISE = with_section(tiny_config(), "reward", kl_estimator="one-sample")
+# Both with the replay KL's warm-up in Eq. 7 (its weight ramps over the updates compared).
+PATHWISE = with_section(
+    tiny_config(), "reward", kl_estimator="one-sample", kl_warmup_steps=12, kl_warmup_start=0.2
+)
 PER_PARAMETER = with_section(
     with_section(tiny_config(estimator="per-parameter"), "policy", optimizer="sgd"),
-    "reward", kl_critics=1,
+    "reward", kl_critics=1, kl_warmup_steps=10, kl_warmup_start=0.3,
 )
 
 
@@ -249,12 +252,16 @@ def test_pathwise_updates_agree_with_jax(jax_learners) -> None:
     # Two KL critics (the ensemble's spread), the one-sample replay KL, a learned, decaying side.
     jl, state, estimator = twins(jax_learners, "pathwise")
     initial = state.to_arrays()
+    weights = []
     for seed in (11, 12):
         key = jax.random.PRNGKey(seed)
         draws = jax_pathwise_draws(jl, key)
         jl.state, jax_metrics = jl.update(jl.state, key)
         torch_metrics = estimator.update(state, draws)
         assert_close_metrics(jax_metrics, torch_metrics)
+        weights.append(float(torch_metrics["kl_weight"]))
+    # 4 steps per update: the mean weight over steps 0-3, then 4-7, of 0.2 + 0.8 * step / 12.
+    np.testing.assert_allclose(weights, [0.2 + 0.8 * 1.5 / 12, 0.2 + 0.8 * 5.5 / 12], rtol=1e-6)
     assert_close_arrays(jl.arrays(), full_arrays(state, estimator))
     for name in ("policy.theta", "skill_side.log_side", "reward.posterior.0.weight"):
         assert not np.allclose(state.to_arrays()[name], initial[name], atol=1e-4), name

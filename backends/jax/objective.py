@@ -165,7 +165,18 @@ def skillset_reward(problem: Problem, nets, theta, log_side, u, latent_noise, ca
 
 
 def reward_function_loss(
-    problem: Problem, nets, theta, log_side, u, latent_noise, a_r, s_r, obs_stats, kl_noise, cand
+    problem: Problem,
+    nets,
+    theta,
+    log_side,
+    u,
+    latent_noise,
+    a_r,
+    s_r,
+    obs_stats,
+    kl_noise,
+    cand,
+    kl_weight=1.0,
 ):
     """Minus Eq. 7 for the latent model, abstraction and posterior; the skillset is held fixed.
 
@@ -175,7 +186,8 @@ def reward_function_loss(
     a = problem.actions(theta, side * u)
     log_q = jnp.mean(posterior_log_prob(problem, nets, a, u, side, latent_noise, cand))
     kl = jnp.mean(replay_kl(problem, nets, a_r, s_r, obs_stats, kl_noise, cand))
-    return -core.reward_function_objective(log_q, kl), {"log_q": log_q, "kl_replay": kl, "a": a}
+    objective = core.reward_function_objective(log_q, kl, kl_weight)
+    return -objective, {"log_q": log_q, "kl_replay": kl, "a": a}
 
 
 def kl_critic_loss(problem: Problem, kl_layers, nets, a_rk, s_rk, obs_stats, kl_noise, cand):

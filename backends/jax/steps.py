@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from backends import core
 from backends.jax import objective
 from backends.jax.networks import CANDIDATE_FEATURES
 from backends.jax.objective import Problem
@@ -40,6 +41,7 @@ def reward_function_step(
     batch: int,
     latent_dim: int,
     skill_dim: int,
+    kl_weight: jax.Array | float = 1.0,
 ):
     """One Adam step of Eq. 7 on the reward networks and one of the KL critics' regression."""
     k_u, k_e, k_r, k_n, k_kr, k_kn = jax.random.split(key, 6)
@@ -53,7 +55,8 @@ def reward_function_step(
     def loss(params):
         full = {**params, "kl_critic": kl_layers}
         return objective.reward_function_loss(
-            problem, full, theta, log_side, u, latent_noise, a_r, s_r, obs_stats, kl_noise, cand
+            problem, full, theta, log_side, u, latent_noise, a_r, s_r, obs_stats, kl_noise, cand,
+            kl_weight,
         )
 
     (neg_j, terms), grads = jax.value_and_grad(loss, has_aux=True)(trainable)
@@ -112,12 +115,19 @@ def kl_critic_step(
 
 
 def make_reward_round(problem: Problem, config, optimiser, kl_optimiser, n_steps: int):
-    """``n_steps`` reward-function steps of the shared networks at the current skillset."""
+    """``n_steps`` reward-function steps of the shared networks at the current skillset.
+
+    With ``reward.kl_warmup_steps`` the replay KL's weight follows :func:`backends.core.kl_weight`
+    of the steps the shared networks' Adam has taken (its ``count``, kept in the checkpoint).
+    """
     cand = jnp.zeros((CANDIDATE_FEATURES,))
+    warmup = (config.reward.kl_warmup_steps, config.reward.kl_warmup_start)
 
     def reward_round(state: dict, key: jax.Array):
         def inner(carry, step_key):
             nets, opt_state = carry
+            # optax.adam's state is (ScaleByAdamState, EmptyState); its count is the steps taken.
+            weight = core.kl_weight(opt_state[0][0].count.astype(jnp.float32), *warmup)
             nets, opt_state, metrics = reward_function_step(
                 problem,
                 optimiser,
@@ -133,7 +143,10 @@ def make_reward_round(problem: Problem, config, optimiser, kl_optimiser, n_steps
                 config.reward.batch,
                 config.reward.latent_dim,
                 problem.skill_dim,
+                weight,
             )
+            if warmup[0] > 0:
+                metrics = {**metrics, "kl_weight": weight}
             return (nets, opt_state), metrics
 
         (nets, opt_state), metrics = jax.lax.scan(

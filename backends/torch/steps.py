@@ -44,6 +44,7 @@ class RewardStep:
     kl_depth: int
     schedule: optim.Schedule
     kl_schedule: optim.Schedule
+    kl_warmup: tuple[int, float] = (0, 1.0)
 
     def __call__(self, params, kl_params, opt, kl_opt, theta, log_side, replay_a, replay_s_n,
                  obs_stats, draws):
@@ -52,6 +53,8 @@ class RewardStep:
         side = torch.exp(log_side)
         a = problem.actions(theta, side * draws["u"])
         a_r, s_r = replay_a[draws["replay"]], replay_s_n[draws["replay"]]
+        # The steps this Adam has taken (optim's count), as JAX reads optax's count.
+        weight = core.kl_weight(opt[0], *self.kl_warmup)
 
         def loss(trainable):
             nets = networks.unflatten(trainable, self.depths)
@@ -60,7 +63,7 @@ class RewardStep:
                 draws["kl_noise"], cand, cand,
             )
             log_q, kl = torch.mean(log_q), torch.mean(kl)
-            return -core.reward_function_objective(log_q, kl), (log_q, kl)
+            return -core.reward_function_objective(log_q, kl, weight), (log_q, kl)
 
         grads, (neg_j, (log_q, kl)) = torch.func.grad_and_value(loss, has_aux=True)(params)
         params, opt = optim.step("adam", params, grads, opt, self.schedule)
@@ -86,6 +89,8 @@ class RewardStep:
             "kl_critic_loss": kl_loss_value,
             "kl_critic_target": kl_target,
         }
+        if self.kl_warmup[0] > 0:
+            metrics["kl_weight"] = weight
         return params, kl_params, opt, kl_opt, metrics
 
 
@@ -101,6 +106,7 @@ class RewardFunctions:
                 len(state.nets["kl_critic"]),
                 optim.Schedule(config.reward.lr),
                 optim.Schedule(config.reward.kl_critic_lr),
+                (config.reward.kl_warmup_steps, config.reward.kl_warmup_start),
             )
         )
         self.opt = optim.init(networks.flatten(state.nets, self.names))
