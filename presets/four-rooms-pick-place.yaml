@@ -1,6 +1,8 @@
 # The default four-rooms pick-and-place run: the four-rooms recipe (pathwise estimator, half of
 # each replay batch from the newest phase, a finite-resolution latent channel) with a
-# four-dimensional latent z_n for the four-dimensional abstract state (agent and object offsets).
+# four-dimensional latent z_n for the four-dimensional abstract state (agent and object offsets),
+# and a warm-up of the replay KL in Eq. 7 over the first 200 updates (8,000 steps of the shared
+# reward networks): without it some seeds collapse to about 3 nats (docs/algorithm.md).
 description: Four rooms pick-and-place, pathwise gradient of the reward, under 20 minutes on 2 CPU cores.
 env: four-rooms-pick-place
 estimator: pathwise
@@ -22,6 +24,7 @@ reward:
   inner_steps: 40
   batch: 128
   latent_min_log_std: -4.0
+  kl_warmup_steps: 8000
 logging:
   log_every: 50
   quick_eval_every: 250
