@@ -1,7 +1,9 @@
 # The default qr-pick-place run: the four-rooms recipe (pathwise estimator, half of each replay batch
 # from the newest phase, a finite-resolution latent channel). The abstraction reads the 13x13 RGB
 # image through a pointwise convolutional encoder with a spatial soft-argmax; the policy reads the
-# skill only (one start state). Quick checks are sparse: each fits an image posterior.
+# skill only (one start state). Quick checks are sparse: each fits an image posterior. The replay
+# KL of Eq. 7 is warmed up over the first 200 updates, as in four-rooms-pick-place: without it
+# seed 0 collapses (2.48 against 4.53 nats; docs/algorithm.md).
 description: RGB QR code pick-and-place, pathwise gradient of the reward, under 20 minutes on 2 CPU cores.
 env: qr-pick-place
 estimator: pathwise
@@ -23,6 +25,7 @@ reward:
   inner_steps: 40
   batch: 128
   latent_min_log_std: -4.0
+  kl_warmup_steps: 8000
 logging:
   log_every: 50
   quick_eval_every: 500
