@@ -294,6 +294,28 @@ def test_the_parity_check_notices_a_different_draw(jax_learners) -> None:
         assert_close_arrays(jl.arrays(), full_arrays(state, estimator))
 
 
+RESUME_COUNTERS = {
+    "updates": 1, "skills_executed": 64, "primitive_steps": 320, "train_seconds": 2.0,
+}
+
+
+def update_draws(jl, estimator: str, key, torch_estimator) -> dict:
+    """The random inputs the JAX update of ``estimator`` draws from ``key``, for torch."""
+    if estimator == "pathwise":
+        return jax_pathwise_draws(jl, key)
+    return jax_per_parameter_draws(jl, key, torch_estimator.n_copies)
+
+
+def assert_restored(learner, arrays: dict) -> None:
+    """``learner`` (either backend) holds ``arrays`` and the counters it was restored with."""
+    restored = learner.arrays()
+    assert set(restored) == set(arrays)
+    for name, value in arrays.items():
+        if name != "state.rng_key":
+            np.testing.assert_array_equal(restored[name], value, err_msg=name)
+    assert learner.counters["updates"] == 1 and learner.counters["train_seconds"] == 2.0
+
+
 @pytest.mark.parametrize("estimator", ["pathwise", "per-parameter"])
 def test_a_jax_run_resumes_under_torch_and_its_next_update_agrees(
     jax_learners, estimator: str
@@ -302,21 +324,12 @@ def test_a_jax_run_resumes_under_torch_and_its_next_update_agrees(
     jl, start = jax_learners[estimator]
     jl.state, _ = jl.update(start, jax.random.PRNGKey(31))
     arrays = jl.arrays()
-    counters = {"updates": 1, "skills_executed": 64, "primitive_steps": 320, "train_seconds": 2.0}
     tl = torch_learner.Learner(jl.config)
-    note = tl.restore(arrays, counters)
+    note = tl.restore(arrays, RESUME_COUNTERS)
     assert note is not None and "reseeded" in note
-    restored = tl.arrays()
-    assert set(restored) == set(arrays)
-    for name, value in arrays.items():
-        if name != "state.rng_key":
-            np.testing.assert_array_equal(restored[name], value, err_msg=name)
-    assert tl.counters["updates"] == 1 and tl.counters["train_seconds"] == 2.0
+    assert_restored(tl, arrays)
     key = jax.random.PRNGKey(32)
-    if estimator == "pathwise":
-        draws = jax_pathwise_draws(jl, key)
-    else:
-        draws = jax_per_parameter_draws(jl, key, tl.estimator.n_copies)
+    draws = update_draws(jl, estimator, key, tl.estimator)
     jl.state, jax_metrics = jl.update(jl.state, key)
     assert_close_metrics(jax_metrics, tl.estimator.update(tl.state, draws))
     assert_close_arrays(jl.arrays(), {
@@ -331,28 +344,20 @@ def test_a_torch_run_resumes_under_jax_and_its_next_update_agrees(
     """The other direction: a torch checkpoint (torch's generator state) continues in JAX."""
     jl, start = jax_learners[estimator]
     jl.state, key_before = start, jl.key
-    counters = {"updates": 1, "skills_executed": 64, "primitive_steps": 320, "train_seconds": 2.0}
     tl = torch_learner.Learner(jl.config)
-    tl.restore(jl.arrays(), counters)
+    tl.restore(jl.arrays(), RESUME_COUNTERS)
 
     def draws_for(key):
-        if estimator == "pathwise":
-            return jax_pathwise_draws(jl, key)
-        return jax_per_parameter_draws(jl, key, tl.estimator.n_copies)
+        return update_draws(jl, estimator, key, tl.estimator)
 
     tl.estimator.update(tl.state, draws_for(jax.random.PRNGKey(34)))
     arrays = tl.arrays()
     assert arrays["state.rng_key"].dtype == np.uint8
     try:
-        note = jl.restore(arrays, counters)
+        note = jl.restore(arrays, RESUME_COUNTERS)
         assert note is not None and "derived" in note
         assert jl.key.dtype == jnp.uint32 and jl.key.shape == (2,)
-        restored = jl.arrays()
-        assert set(restored) == set(arrays)
-        for name, value in arrays.items():
-            if name != "state.rng_key":
-                np.testing.assert_array_equal(restored[name], value, err_msg=name)
-        assert jl.counters["updates"] == 1 and jl.counters["train_seconds"] == 2.0
+        assert_restored(jl, arrays)
         key = jax.random.PRNGKey(35)
         draws = draws_for(key)
         jl.state, jax_metrics = jl.update(jl.state, key)

@@ -15,6 +15,7 @@ import torch
 
 from backends import core
 from backends.torch import runtime
+from backends.torch.networks import from_numpy as _tensor
 from opeb_cli import posterior_fit
 
 Layers = list[tuple[torch.Tensor, torch.Tensor]]
@@ -83,10 +84,6 @@ class TorchPosteriorTrainer:
         with torch.no_grad():
             log_q = _log_prob(params, _tensor(x), _tensor(u), self._image_shape)
         return log_q.numpy().astype(np.float64)
-
-
-def _tensor(array: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.array(array, dtype=np.float32, copy=True))
 
 
 def _log_prob(
