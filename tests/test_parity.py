@@ -28,8 +28,10 @@ import jax.numpy as jnp  # noqa: E402
 import environments  # noqa: E402
 import presets  # noqa: E402
 from backends.jax import learner as jax_learner  # noqa: E402
+from backends.jax import per_parameter as jax_per_parameter  # noqa: E402
 from backends.jax import replay as jax_replay  # noqa: E402
 from backends.torch import learner as torch_learner  # noqa: E402
+from backends.torch import per_parameter as torch_per_parameter  # noqa: E402
 from backends.torch.state import State  # noqa: E402
 from opeb_cli import evaluation  # noqa: E402
 from opeb_cli.app import app  # noqa: E402
@@ -184,6 +186,13 @@ PER_PARAMETER = with_section(
     with_section(tiny_config(estimator="per-parameter"), "policy", optimizer="sgd"),
     "reward", kl_critics=1, kl_warmup_steps=10, kl_warmup_start=0.3,
 )
+# An image task: the copies read the shared image encoder's features of the replay buffer.
+PER_PARAMETER_IMAGE = PER_PARAMETER.model_copy(update={"env": "qr-nav"})
+CONFIGS = {
+    "pathwise": PATHWISE,
+    "per-parameter": PER_PARAMETER,
+    "per-parameter-image": PER_PARAMETER_IMAGE,
+}
 
 
 @pytest.fixture(scope="module")
@@ -194,7 +203,7 @@ def jax_learners() -> dict:
     replay for both backends, without compiling JAX's interaction functions).
     """
     learners = {}
-    for config in (PATHWISE, PER_PARAMETER):
+    for name, config in CONFIGS.items():
         jl = jax_learner.Learner(config)
         tl = torch_learner.Learner(config)
         tl.state = State.from_arrays(jl.arrays())
@@ -204,7 +213,7 @@ def jax_learners() -> dict:
         replay = {name: jnp.asarray(arrays[f"replay.{name}"]) for name in jl.state["replay"]}
         stats = (jnp.asarray(arrays["reward.obs_mean"]), jnp.asarray(arrays["reward.obs_std"]))
         jl.state = {**jl.state, "replay": replay, "obs_stats": stats}
-        learners[config.estimator] = (jl, jl.state)
+        learners[name] = (jl, jl.state)
     return learners
 
 
@@ -222,12 +231,12 @@ def full_arrays(state: State, estimator) -> dict:
     return {**state.to_arrays(), **estimator.state_arrays(state)}
 
 
-def assert_close_arrays(jax_arrays: dict, torch_arrays: dict) -> None:
-    """Every array torch writes matches JAX's array of that name."""
+def assert_close_arrays(jax_arrays: dict, torch_arrays: dict, skip: str | None = None) -> None:
+    """Every array torch writes matches JAX's array of that name (but those naming ``skip``)."""
     shared = {name for name in jax_arrays if name != "state.rng_key"}
     assert shared <= set(torch_arrays), sorted(shared - set(torch_arrays))
     for name, value in torch_arrays.items():
-        if name == "state.rng_key":
+        if name == "state.rng_key" or (skip is not None and skip in name):
             continue
         expected = jax_arrays[name]
         assert value.shape == expected.shape and value.dtype == expected.dtype, name
@@ -267,9 +276,11 @@ def test_pathwise_updates_agree_with_jax(jax_learners) -> None:
         assert not np.allclose(state.to_arrays()[name], initial[name], atol=1e-4), name
 
 
-def test_per_parameter_updates_agree_with_jax(jax_learners) -> None:
-    # 71 copies, 2 antithetic pairs each, Adam fine-tuning of the copies, SGD on theta.
-    jl, state, estimator = twins(jax_learners, "per-parameter")
+@pytest.mark.parametrize("name", ["per-parameter", "per-parameter-image"])
+def test_per_parameter_updates_agree_with_jax(jax_learners, name: str) -> None:
+    # 71 copies (four-rooms; 55 on qr-nav, whose copies share the image encoder), 2 antithetic
+    # pairs each, Adam fine-tuning of the copies, SGD on theta.
+    jl, state, estimator = twins(jax_learners, name)
     for seed in (21, 22):
         key = jax.random.PRNGKey(seed)
         draws = jax_per_parameter_draws(jl, key, estimator.n_copies)
@@ -279,7 +290,18 @@ def test_per_parameter_updates_agree_with_jax(jax_learners) -> None:
         np.testing.assert_allclose(
             estimator.kappa.numpy(), np.asarray(jl.state["kappa"]), rtol=RTOL, atol=ATOL
         )
-    assert_close_arrays(jl.arrays(), full_arrays(state, estimator))
+    if name == "per-parameter":
+        assert_close_arrays(jl.arrays(), full_arrays(state, estimator))
+        return
+    # The image encoder's parameters are compared through what they compute. Some of their
+    # gradients are zero but for rounding (a bias of the last layer shifts a channel's map where
+    # the ReLU is open, which the soft-argmax ignores), and Adam turns that rounding into steps
+    # of a full learning rate (measured: 1e-3 on one bias). The features agree.
+    assert_close_arrays(jl.arrays(), full_arrays(state, estimator), skip="abstraction_encoder")
+    jax_features = jax_per_parameter.copy_inputs(jl.problem, jl.state)[1]["s_n"]
+    torch_features = torch_per_parameter.copy_inputs(estimator.problem, state)[0]
+    assert torch_features.shape == (PER_PARAMETER_IMAGE.interaction.replay_capacity, 8)
+    np.testing.assert_allclose(torch_features.numpy(), np.asarray(jax_features), atol=1e-4)
 
 
 def test_the_parity_check_notices_a_different_draw(jax_learners) -> None:

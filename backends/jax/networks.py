@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from backends.core import layer_shapes
 
 CANDIDATE_FEATURES = 1
+ENCODER = "abstraction_encoder"  # the abstraction's pointwise image encoder, on image tasks
 
 Layers = list[tuple[jax.Array, jax.Array]]
 
@@ -55,7 +56,7 @@ def init_reward_networks(
     kl_keys = jax.random.split(k_gamma, kl_critics)
     extra = {}
     if encoder_sizes:
-        extra["abstraction_encoder"] = init_mlp(k_enc, list(encoder_sizes))
+        extra[ENCODER] = init_mlp(k_enc, list(encoder_sizes))
         obs_dim = 2 * encoder_sizes[-1]
     return {
         **extra,

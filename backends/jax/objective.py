@@ -16,6 +16,7 @@ import jax.numpy as jnp
 
 from backends import core
 from backends.jax import replay
+from backends.jax.networks import ENCODER
 
 
 @dataclass(frozen=True)
@@ -85,9 +86,9 @@ def latent_of_states(problem: Problem, nets, s_n, obs_stats, cand):
     """
     mean, std = obs_stats
     x = (s_n - mean) / std
-    if "abstraction_encoder" in nets:
+    if ENCODER in nets:
         x = core.pixel_encoder_apply(
-            nets["abstraction_encoder"],
+            nets[ENCODER],
             x,
             problem.image_shape,
             detach=jax.lax.stop_gradient,

@@ -6,6 +6,10 @@ and inner critic ``kappa_i``. It scores candidates ``theta~ = theta + noise * ep
 greedy ``theta`` with entry ``i`` moved; for the last copy, ``log l~ = log l + side noise * eps``),
 and its networks see the normalised perturbation ``eps`` as their candidate feature. All copies
 are stacked on one leading axis and ``jax.vmap``-ed; the whole update is one jitted function.
+On image tasks the copies share the shared abstraction's image encoder, held fixed while they
+fine-tune: the replay buffer's images are encoded once per update (:func:`copy_inputs`) and each
+copy's abstraction head reads those features, instead of every copy encoding every image of its
+batches.
 With several devices the copies axis is laid over a one-axis mesh (:mod:`backends.jax.sharding`).
 
 Per update:
@@ -32,7 +36,7 @@ import optax
 from backends import core
 from backends.core import count_parameters
 from backends.jax import objective, sharding, steps
-from backends.jax.networks import CANDIDATE_FEATURES
+from backends.jax.networks import CANDIDATE_FEATURES, ENCODER
 from backends.jax.pathwise import decaying
 from opeb_cli.config import Config
 
@@ -42,6 +46,29 @@ def _policy_optimiser(config: Config) -> optax.GradientTransformation:
     if config.policy.optimizer == "sgd":
         return optax.sgd(lr)
     return optax.adam(lr)
+
+
+def copy_inputs(problem, state: dict) -> tuple[dict, dict, tuple[jax.Array, jax.Array]]:
+    """What the copies fine-tune from: the shared networks, the replay buffer, ``s_n``'s scaling.
+
+    Without an image encoder these are the state's own. With one, the copies get the networks
+    without it, a buffer whose ``s_n`` are the shared encoder's features of the buffer's images
+    (standardised and encoded once, without gradient), and the identity scaling.
+    """
+    nets, buffer, obs_stats = state["nets"], state["replay"], state["obs_stats"]
+    if ENCODER not in nets:
+        return nets, buffer, obs_stats
+    mean, std = obs_stats
+    features = jax.lax.stop_gradient(
+        core.pixel_encoder_apply(
+            nets[ENCODER], (buffer["s_n"] - mean) / std, problem.image_shape,
+            detach=jax.lax.stop_gradient,
+        )
+    )
+    width = features.shape[-1]
+    heads = {name: layers for name, layers in nets.items() if name != ENCODER}
+    identity = (jnp.zeros(width, features.dtype), jnp.ones(width, features.dtype))
+    return heads, {**buffer, "s_n": features}, identity
 
 
 def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None):
@@ -158,15 +185,16 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
         step_keys = jax.random.split(key, pp.inner_steps)
         # [copies, steps, key]: copy i's key at each inner step, as the unsharded scan drew it.
         keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, n_copies))(step_keys), 0, 1)
+        nets, buffer, obs_stats = copy_inputs(problem, state)
         kappa, metrics = run_copies(
             sharding.pad_copies(state["kappa"], n_padded),
             jnp.arange(n_padded),
             sharding.pad_copies(keys, n_padded),
-            state["nets"],
+            nets,
             state["theta"],
             state["log_side"],
-            state["replay"],
-            state["obs_stats"],
+            buffer,
+            obs_stats,
         )
         # Padded copies end here: only the first n_copies are read.
         metrics = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[:n_copies], 0, 1), metrics)

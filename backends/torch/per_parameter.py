@@ -21,6 +21,10 @@ so copies stay independent. :class:`CopyStep` is written for any leading axes, s
 function also runs for one copy under ``torch.func.vmap``; batched matmuls measured faster
 (``benchmarks/backends.py --vmap``), so the learner uses them.
 
+On image tasks the copies share the shared abstraction's image encoder, held fixed while they
+fine-tune (:func:`copy_inputs`, as in the JAX backend): the buffer's images are encoded once per
+update and each copy's abstraction head reads the features.
+
 Over several ``torchrun`` ranks each computes a contiguous block of the copies and an all-gather
 joins their inner critics (:mod:`backends.torch.distributed`).
 """
@@ -36,10 +40,38 @@ from backends.core import count_parameters
 from backends.torch import draws as draw_lib
 from backends.torch import networks, objective, optim, runtime, steps
 from backends.torch.distributed import Ranks
-from backends.torch.networks import CANDIDATE_FEATURES, from_numpy, to_numpy
+from backends.torch.networks import CANDIDATE_FEATURES, ENCODER, from_numpy, to_numpy
 from backends.torch.objective import Problem
 from backends.torch.state import State
 from opeb_cli.config import Config
+
+
+def copy_names(nets: dict) -> tuple[str, ...]:
+    """The networks every copy owns and fine-tunes: Eq. 7's, less the shared image encoder."""
+    return tuple(name for name in networks.trainable_names(nets) if name != ENCODER)
+
+
+def copy_inputs(problem: Problem, state: State):
+    """The replay ``s_n`` and their scaling as the copies read them.
+
+    Without an image encoder these are the buffer's observations and the state's scaling. With
+    one, they are the shared encoder's features of the buffer's images (standardised and encoded
+    once, without gradient) and the identity scaling.
+    """
+    s_n, obs_stats = state.replay.s_n, state.obs_stats
+    if ENCODER not in state.nets:
+        return s_n, obs_stats
+    mean, std = obs_stats
+    with torch.no_grad():
+        features = objective.pixel_features(
+            state.nets[ENCODER], (s_n - mean) / std, problem.image_shape
+        )
+    width = features.shape[-1]
+    identity = (
+        torch.zeros(width, dtype=features.dtype, device=features.device),
+        torch.ones(width, dtype=features.dtype, device=features.device),
+    )
+    return features, identity
 
 
 @dataclass(frozen=True)
@@ -166,7 +198,7 @@ class PerParameter:
         self.kappa = torch.zeros(self.n_copies, 3, device=device)
         self.copy_rule = CopyStep(
             problem,
-            networks.depths(state.nets, networks.trainable_names(state.nets)),
+            networks.depths(state.nets, copy_names(state.nets)),
             len(state.nets["kl_critic"]),
             pp.copy_optimizer,
             optim.Schedule(pp.copy_lr),
@@ -233,17 +265,17 @@ class PerParameter:
             side_directions = side_directions.index_select(0, block)
             draws = {name: value.index_select(1, block) for name, value in draws.items()}
         copies = kappa.shape[0]
-        names = networks.trainable_names(state.nets)
-        params = networks.stack_copies(networks.flatten(state.nets, names), copies)
+        params = networks.stack_copies(networks.flatten(state.nets, copy_names(state.nets)), copies)
         kl_params = networks.stack_copies(networks.flatten(state.nets, ("kl_critic",)), copies)
         opt = optim.init(params, self.pp.copy_optimizer)
         kl_opt = optim.init(kl_params, self.pp.copy_optimizer)
+        replay_s_n, obs_stats = copy_inputs(self.problem, state)
         rows = []
         for index in range(draws["u"].shape[0]):
             params, kl_params, opt, kl_opt, kappa, metrics = self.copy_step(
                 params, kl_params, opt, kl_opt, kappa, directions,
                 side_directions, state.theta, state.log_side, state.replay.a,
-                state.replay.s_n, state.obs_stats, draw_lib.at(draws, index),
+                replay_s_n, obs_stats, draw_lib.at(draws, index),
             )
             rows.append(metrics)
         metrics = {name: torch.stack([row[name] for row in rows]) for name in rows[0]}
