@@ -2,7 +2,10 @@
 # each replay batch from the newest phase, a finite-resolution latent channel) with a
 # four-dimensional latent z_n for the four-dimensional abstract state (agent and object offsets),
 # and a warm-up of the replay KL in Eq. 7 over the first 200 updates (8,000 steps of the shared
-# reward networks): without it some seeds collapse to about 3 nats (docs/algorithm.md).
+# reward networks): without it some seeds collapse to about 3 nats (docs/algorithm.md). The
+# policy's output layer starts ten times larger than the default (init_scale 1.0), so that the
+# first phases' grips differ between skills and the reward functions can see what a grip does:
+# 7.13 against 6.59 nats over training seeds 0-5, two of them carrying the object (README).
 description: Four rooms pick-and-place, pathwise gradient of the reward, under 20 minutes on 2 CPU cores.
 env: four-rooms-pick-place
 estimator: pathwise
@@ -15,6 +18,7 @@ interaction:
   recent_fraction: 0.5
 policy:
   hidden: [32]
+  init_scale: 1.0
   lr: 1.0e-3
   lr_final_fraction: 0.1
   steps_per_update: 5
