@@ -3,7 +3,9 @@
 # image through a pointwise convolutional encoder with a spatial soft-argmax; the policy reads the
 # skill only (one start state). Quick checks are sparse: each fits an image posterior. The replay
 # KL of Eq. 7 is warmed up over the first 200 updates, as in four-rooms-pick-place: without it
-# seed 0 collapses (2.48 against 4.53 nats; docs/algorithm.md).
+# seed 0 collapses (2.48 against 4.53 nats; docs/algorithm.md). The policy's output layer starts
+# ten times larger than the default (init_scale 1.0), as in four-rooms-pick-place: seed 0 6.25
+# against 4.53 nats, seed 1 3.79 against 4.36 (README).
 description: RGB QR code pick-and-place, pathwise gradient of the reward, under 20 minutes on 2 CPU cores.
 env: qr-pick-place
 estimator: pathwise
@@ -16,6 +18,7 @@ interaction:
   recent_fraction: 0.5
 policy:
   hidden: [32]
+  init_scale: 1.0
   lr: 1.0e-3
   lr_final_fraction: 0.1
   steps_per_update: 5

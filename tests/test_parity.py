@@ -281,7 +281,7 @@ def test_per_parameter_updates_agree_with_jax(jax_learners, name: str) -> None:
     # 71 copies (four-rooms; 55 on qr-nav, whose copies share the image encoder), 2 antithetic
     # pairs each, Adam fine-tuning of the copies, SGD on theta.
     jl, state, estimator = twins(jax_learners, name)
-    for seed in (21, 22):
+    for seed in (21, 22) if name == "per-parameter" else (21,):  # one image update: its cost
         key = jax.random.PRNGKey(seed)
         draws = jax_per_parameter_draws(jl, key, estimator.n_copies)
         jl.state, jax_metrics = jl.update(jl.state, key)
