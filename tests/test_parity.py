@@ -203,7 +203,7 @@ def jax_learners() -> dict:
     replay for both backends, without compiling JAX's interaction functions).
     """
     learners = {}
-    for name, config in CONFIGS.items():
+    for label, config in CONFIGS.items():
         jl = jax_learner.Learner(config)
         tl = torch_learner.Learner(config)
         tl.state = State.from_arrays(jl.arrays())
@@ -213,7 +213,7 @@ def jax_learners() -> dict:
         replay = {name: jnp.asarray(arrays[f"replay.{name}"]) for name in jl.state["replay"]}
         stats = (jnp.asarray(arrays["reward.obs_mean"]), jnp.asarray(arrays["reward.obs_std"]))
         jl.state = {**jl.state, "replay": replay, "obs_stats": stats}
-        learners[name] = (jl, jl.state)
+        learners[label] = (jl, jl.state)
     return learners
 
 
