@@ -5,7 +5,7 @@
 # KL of Eq. 7 is warmed up over the first 200 updates, as in four-rooms-pick-place: without it
 # seed 0 collapses (2.48 against 4.53 nats; docs/algorithm.md). The policy's output layer starts
 # ten times larger than the default (init_scale 1.0), as in four-rooms-pick-place: seed 0 6.25
-# against 4.53 nats, seed 1 3.79 against 4.36 (README).
+# against 4.53 nats (6.00 run alone), seed 1 3.79 against 4.36 (README).
 description: RGB QR code pick-and-place, pathwise gradient of the reward, under 20 minutes on 2 CPU cores.
 env: qr-pick-place
 estimator: pathwise
