@@ -84,6 +84,13 @@ def latent_of_states(problem: Problem, nets, s_n, obs_stats, cand):
 
     Images go through the abstraction's pointwise encoder first (``abstraction_encoder``).
     """
+    return _latent(
+        problem, nets["abstraction"], abstraction_inputs(problem, nets, s_n, obs_stats), cand
+    )
+
+
+def abstraction_inputs(problem: Problem, nets, s_n, obs_stats) -> jax.Array:
+    """What the abstraction's MLP reads: ``s_n`` standardised, then encoded if it is an image."""
     mean, std = obs_stats
     x = (s_n - mean) / std
     if ENCODER in nets:
@@ -93,7 +100,7 @@ def latent_of_states(problem: Problem, nets, s_n, obs_stats, cand):
             problem.image_shape,
             detach=jax.lax.stop_gradient,
         )
-    return _latent(problem, nets["abstraction"], x, cand)
+    return x
 
 
 def _kl_critic(problem: Problem, layers, a, cand) -> jax.Array:

@@ -58,12 +58,8 @@ def copy_inputs(problem, state: dict) -> tuple[dict, dict, tuple[jax.Array, jax.
     nets, buffer, obs_stats = state["nets"], state["replay"], state["obs_stats"]
     if ENCODER not in nets:
         return nets, buffer, obs_stats
-    mean, std = obs_stats
     features = jax.lax.stop_gradient(
-        core.pixel_encoder_apply(
-            nets[ENCODER], (buffer["s_n"] - mean) / std, problem.image_shape,
-            detach=jax.lax.stop_gradient,
-        )
+        objective.abstraction_inputs(problem, nets, buffer["s_n"], obs_stats)
     )
     width = features.shape[-1]
     heads = {name: layers for name, layers in nets.items() if name != ENCODER}

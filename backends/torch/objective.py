@@ -87,11 +87,18 @@ def latent_of_states(problem: Problem, nets: dict, s_n, obs_stats, cand: torch.T
 
     Images go through the abstraction's pointwise encoder first (``abstraction_encoder``).
     """
+    return _latent(
+        problem, nets["abstraction"], abstraction_inputs(problem, nets, s_n, obs_stats), cand
+    )
+
+
+def abstraction_inputs(problem: Problem, nets: dict, s_n, obs_stats) -> torch.Tensor:
+    """What the abstraction's MLP reads: ``s_n`` standardised, then encoded if it is an image."""
     mean, std = obs_stats
     x = (s_n - mean) / std
     if ENCODER in nets:
         x = pixel_features(nets[ENCODER], x, problem.image_shape)
-    return _latent(problem, nets["abstraction"], x, cand)
+    return x
 
 
 def pixel_features(layers: Layers, x: torch.Tensor, image_shape) -> torch.Tensor:

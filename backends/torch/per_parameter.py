@@ -61,11 +61,8 @@ def copy_inputs(problem: Problem, state: State):
     s_n, obs_stats = state.replay.s_n, state.obs_stats
     if ENCODER not in state.nets:
         return s_n, obs_stats
-    mean, std = obs_stats
     with torch.no_grad():
-        features = objective.pixel_features(
-            state.nets[ENCODER], (s_n - mean) / std, problem.image_shape
-        )
+        features = objective.abstraction_inputs(problem, state.nets, s_n, obs_stats)
     width = features.shape[-1]
     identity = (
         torch.zeros(width, dtype=features.dtype, device=features.device),
