@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class _Section(BaseModel):
@@ -27,7 +27,7 @@ class BudgetConfig(_Section):
 
 class InteractionConfig(_Section):
     skills_per_phase: int = Field(
-        256, ge=1, description="Skills executed greedily in each phase 1."
+        256, ge=1, description="Skills executed in each phase 1 (greedily unless explore_scale)."
     )
     replay_capacity: int = Field(
         4096, ge=1, description="Transitions (s0, a, s_n) kept in the replay buffer (FIFO)."
@@ -35,6 +35,47 @@ class InteractionConfig(_Section):
     recent_fraction: float = Field(
         0.5, ge=0, le=1, description="Share of each replay batch drawn from the newest phase."
     )
+    explore_scale: float = Field(
+        0.0,
+        ge=0,
+        description="Std of the Gaussian noise added to every entry of theta for a phase's "
+        "exploring skills (exploration in skillset space); 0 executes every skill greedily.",
+    )
+    explore_fraction: float = Field(
+        0.5,
+        gt=0,
+        lt=1,
+        description="Share of each phase's skills executed by perturbed skillsets when "
+        "explore_scale > 0; the others run greedily.",
+    )
+    explore_groups: int = Field(
+        4,
+        ge=1,
+        description="Perturbed skillsets (fresh noise each phase) sharing a phase's exploring "
+        "skills equally.",
+    )
+
+    @model_validator(mode="after")
+    def _groups_have_skills(self) -> InteractionConfig:
+        if self.explore_scale > 0 and exploring_layout(self)[1] == 0:
+            raise ValueError(
+                f"explore_groups={self.explore_groups} perturbed skillsets cannot share "
+                f"{int(self.skills_per_phase * self.explore_fraction)} exploring skills "
+                f"(skills_per_phase x explore_fraction); lower explore_groups or raise "
+                "skills_per_phase"
+            )
+        return self
+
+
+def exploring_layout(interaction: InteractionConfig) -> tuple[int, int]:
+    """``(greedy, per_group)``: a phase's first ``greedy`` skills run the greedy skillset, then
+    each of ``explore_groups`` perturbed skillsets runs ``per_group`` skills (``(K, 0)`` when
+    exploration is off)."""
+    skills = interaction.skills_per_phase
+    if interaction.explore_scale == 0:
+        return skills, 0
+    per_group = int(skills * interaction.explore_fraction) // interaction.explore_groups
+    return skills - per_group * interaction.explore_groups, per_group
 
 
 class PolicyConfig(_Section):

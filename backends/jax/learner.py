@@ -32,7 +32,9 @@ from environments import Environment, NonFiniteActionError, get_environment
 from opeb_cli.checkpoint import RNG_KEY, CheckpointError
 from opeb_cli.config import (
     Config,
+    InteractionConfig,
     abstraction_encoder_sizes,
+    exploring_layout,
     policy_sizes_of,
     policy_start_input,
 )
@@ -91,6 +93,30 @@ def draw_noise(env: Environment, key: jax.Array, batch: int) -> dict[str, jax.Ar
     return out
 
 
+def phase_actions(
+    problem: objective.Problem,
+    interaction: InteractionConfig,
+    theta: jax.Array,
+    z: jax.Array,
+    key: jax.Array | None,
+) -> jax.Array:
+    """A phase's actions for skills ``z``: the greedy skillset's for the first skills, then
+    those of ``interaction.explore_groups`` skillsets ``theta + explore_scale * noise`` (one
+    fresh noise from ``key`` each), each for an equal share of the rest (``exploring_layout``).
+    """
+    greedy, per_group = exploring_layout(interaction)
+    if per_group == 0:
+        return problem.actions(theta, z)
+    groups = interaction.explore_groups
+    noise = jax.random.normal(key, (groups, theta.shape[0]))
+    explored = jax.vmap(problem.actions)(
+        theta + interaction.explore_scale * noise, z[greedy:].reshape(groups, per_group, -1)
+    )
+    return jnp.concatenate(
+        [problem.actions(theta, z[:greedy]), explored.reshape(groups * per_group, -1)]
+    )
+
+
 class Learner:
     """One OPEB training run with the JAX backend (on ``devices``, default: all visible)."""
 
@@ -116,6 +142,7 @@ class Learner:
         self.state = self._place(self._initial_state(init_opt))
         self.key = self._place(self.key)
         self._finite_names, self._all_finite = state_io.make_finite_check(self.state)
+        self._explores = exploring_layout(config.interaction)[1] > 0
         self._act = self._jit(self._act_fn)
         # A host-only environment (the Gymnasium adapter) runs outside jit, on the host.
         self._execute = (
@@ -183,15 +210,21 @@ class Learner:
         }
 
     def _act_fn(self, theta, log_side, key):
-        u = jax.random.uniform(key, (self.config.interaction.skills_per_phase, self.env.skill_dim))
-        return self.problem.actions(theta, jnp.exp(log_side) * (u - 0.5))
+        k_u, k_explore = jax.random.split(key) if self._explores else (key, None)
+        u = jax.random.uniform(k_u, (self.config.interaction.skills_per_phase, self.env.skill_dim))
+        z = jnp.exp(log_side) * (u - 0.5)
+        return phase_actions(self.problem, self.config.interaction, theta, z, k_explore)
 
     def _store_and_measure_fn(self, state, a, s_n):
+        # The on-policy KL is measured on the greedy skills only, the ones the reward scores.
         cand = jnp.zeros((CANDIDATE_FEATURES,))
+        greedy = exploring_layout(self.config.interaction)[0]
         measured = objective.latent_kl(
-            self.problem, state["nets"], a, s_n, state["obs_stats"], cand
+            self.problem, state["nets"], a[:greedy], s_n[:greedy], state["obs_stats"], cand
         )
-        predicted = objective.kl_critic_values(self.problem, state["nets"]["kl_critic"], a, cand)
+        predicted = objective.kl_critic_values(
+            self.problem, state["nets"]["kl_critic"], a[:greedy], cand
+        )
         s0 = jnp.broadcast_to(jnp.asarray(self.env.s0, jnp.float32), s_n.shape)
         buffer = replay.add(state["replay"], s0, a, s_n)
         return {**state, "replay": buffer}, {
@@ -200,7 +233,7 @@ class Learner:
         }
 
     def interact(self) -> dict[str, float]:
-        """Phase 1: execute one batch of skills greedily and store the transitions."""
+        """Phase 1: execute one batch of skills (greedily, or some by perturbed skillsets)."""
         a = self._act(self.state["theta"], self.state["log_side"], self._next_key())
         a_host = np.asarray(a)
         try:

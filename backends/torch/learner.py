@@ -36,9 +36,35 @@ from environments import Environment, NonFiniteActionError, get_environment
 from opeb_cli.checkpoint import RNG_KEY
 from opeb_cli.config import (
     Config,
+    InteractionConfig,
+    exploring_layout,
     policy_sizes_of,
     policy_start_input,
 )
+
+
+def phase_actions(
+    problem: objective.Problem,
+    interaction: InteractionConfig,
+    theta: torch.Tensor,
+    z: torch.Tensor,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """A phase's actions for skills ``z``: the greedy skillset's for the first skills, then
+    those of ``interaction.explore_groups`` skillsets ``theta + explore_scale * noise`` (fresh
+    noise from ``generator``, on its device), each for an equal share of the rest.
+    """
+    greedy, per_group = exploring_layout(interaction)
+    if per_group == 0:
+        return problem.actions(theta, z)
+    shape = (interaction.explore_groups, theta.shape[0])
+    noise = torch.randn(shape, generator=generator, device=generator.device)
+    perturbed = theta + interaction.explore_scale * noise.to(theta.device)
+    explored = [
+        problem.actions(theta_g, z_g)
+        for theta_g, z_g in zip(perturbed, torch.split(z[greedy:], per_group), strict=True)
+    ]
+    return torch.cat([problem.actions(theta, z[:greedy]), *explored])
 
 
 class NonFiniteTrainingError(FloatingPointError):
@@ -137,15 +163,14 @@ class Learner:
         return note
 
     def interact(self) -> dict[str, float]:
-        """Phase 1: execute one batch of skills greedily and store the transitions."""
+        """Phase 1: execute one batch of skills (greedily, or some by perturbed skillsets)."""
         state, env = self.state, self.env
         batch = self.config.interaction.skills_per_phase
         host = self.generator.device
         with torch.no_grad():
             u = torch.rand(batch, env.skill_dim, generator=self.generator, device=host)
-            a = self.problem.actions(
-                state.theta, torch.exp(state.log_side) * (u.to(self.device) - 0.5)
-            )
+            z = torch.exp(state.log_side) * (u.to(self.device) - 0.5)
+            a = phase_actions(self.problem, self.config.interaction, state.theta, z, self.generator)
         a_host = a.cpu()
         try:
             env.validate_actions(a_host.numpy())
@@ -172,6 +197,9 @@ class Learner:
         return measured
 
     def _measure(self, a: torch.Tensor, s_n: torch.Tensor) -> dict[str, float]:
+        # The on-policy KL is measured on the greedy skills only, the ones the reward scores.
+        greedy = exploring_layout(self.config.interaction)[0]
+        a, s_n = a[:greedy], s_n[:greedy]
         cand = torch.zeros(CANDIDATE_FEATURES, device=self.device)
         with torch.no_grad():
             measured = objective.latent_kl(
