@@ -4,8 +4,10 @@
 # and a warm-up of the replay KL in Eq. 7 over the first 200 updates (8,000 steps of the shared
 # reward networks): without it some seeds collapse to about 3 nats (docs/algorithm.md). The
 # policy's output layer starts ten times larger than the default (init_scale 1.0), so that the
-# first phases' grips differ between skills and the reward functions can see what a grip does:
-# 7.13 against 6.59 nats over training seeds 0-5, two of them carrying the object (README).
+# first phases' grips differ between skills and the reward functions can see what a grip does,
+# and the skill cube starts three times wider (skill_side.initial 3), so that mixed grips survive
+# the first updates' contraction of the skillset: every training seed 0-5 then carries the object,
+# 8.88 +- 0.41 nats against 7.13 +- 1.41 at side 1 (README, docs/algorithm.md).
 description: Four rooms pick-and-place, pathwise gradient of the reward, under 20 minutes on 2 CPU cores.
 env: four-rooms-pick-place
 estimator: pathwise
@@ -16,6 +18,8 @@ interaction:
   skills_per_phase: 256
   replay_capacity: 4096
   recent_fraction: 0.5
+skill_side:
+  initial: 3.0
 policy:
   hidden: [32]
   init_scale: 1.0
