@@ -61,7 +61,7 @@ class InteractionConfig(_Section):
             raise ValueError(
                 f"explore_groups={self.explore_groups} perturbed skillsets cannot share "
                 f"{int(self.skills_per_phase * self.explore_fraction)} exploring skills "
-                f"(skills_per_phase x explore_fraction); lower explore_groups or raise "
+                "(skills_per_phase x explore_fraction); lower explore_groups or raise "
                 "skills_per_phase"
             )
         return self
@@ -299,6 +299,15 @@ class Config(_Section):
     vic: VicConfig = VicConfig()
     gcrl: GcrlConfig = GcrlConfig()
     logging: LoggingConfig = LoggingConfig()
+
+    @model_validator(mode="after")
+    def _exploration_is_opeb_only(self) -> Config:
+        if self.algo != "opeb" and self.interaction.explore_scale > 0:
+            raise ValueError(
+                f"interaction.explore_scale applies to algo opeb only; the {self.algo} "
+                "baseline executes its own skills (set it to 0)"
+            )
+        return self
 
 
 def policy_sizes(config: Config, obs_dim: int, skill_dim: int, action_dim: int) -> list[int]:

@@ -60,6 +60,8 @@ def test_more_groups_than_exploring_skills_is_refused_with_a_clear_error() -> No
     with pytest.raises(ValidationError, match=message):
         explore_config(explore_groups=9)
     explore_config(0.0, explore_groups=9)  # without exploration the groups are never used
+    with pytest.raises(ValidationError, match="applies to algo opeb only; the vic baseline"):
+        Config.model_validate({"algo": "vic", "interaction": {"explore_scale": 0.1}})
 
 
 def jax_phase_actions(config: Config) -> Callable[[float, np.ndarray], tuple[np.ndarray, ...]]:
