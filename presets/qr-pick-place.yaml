@@ -5,7 +5,10 @@
 # KL of Eq. 7 is warmed up over the first 200 updates, as in four-rooms-pick-place: without it
 # seed 0 collapses (2.48 against 4.53 nats; docs/algorithm.md). The policy's output layer starts
 # ten times larger than the default (init_scale 1.0), as in four-rooms-pick-place: seed 0 6.25
-# against 4.53 nats (6.00 run alone), seed 1 3.79 against 4.36 (README).
+# against 4.53 nats (6.00 run alone), seed 1 3.79 against 4.36 (README). The latent channel is
+# coarser than in the other presets (latent_min_log_std -3 against -4): with the larger start its
+# replay KL and log q had grown to 5-6 and 10 nats; at -3, seeds 0 and 1 gave 6.73 and 4.35
+# against 6.25 and 3.79 (README).
 description: RGB QR code pick-and-place, pathwise gradient of the reward, under 20 minutes on 2 CPU cores.
 env: qr-pick-place
 estimator: pathwise
@@ -27,7 +30,7 @@ reward:
   latent_dim: 4
   inner_steps: 40
   batch: 128
-  latent_min_log_std: -4.0
+  latent_min_log_std: -3.0
   kl_warmup_steps: 8000
 logging:
   log_every: 50
