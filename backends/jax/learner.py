@@ -142,7 +142,6 @@ class Learner:
         self.state = self._place(self._initial_state(init_opt))
         self.key = self._place(self.key)
         self._finite_names, self._all_finite = state_io.make_finite_check(self.state)
-        self._explores = exploring_layout(config.interaction)[1] > 0
         self._act = self._jit(self._act_fn)
         # A host-only environment (the Gymnasium adapter) runs outside jit, on the host.
         self._execute = (
@@ -210,7 +209,9 @@ class Learner:
         }
 
     def _act_fn(self, theta, log_side, key):
-        k_u, k_explore = jax.random.split(key) if self._explores else (key, None)
+        # The key is split only when exploring, so a greedy run keeps its random stream.
+        explores = exploring_layout(self.config.interaction)[1] > 0
+        k_u, k_explore = jax.random.split(key) if explores else (key, None)
         u = jax.random.uniform(k_u, (self.config.interaction.skills_per_phase, self.env.skill_dim))
         z = jnp.exp(log_side) * (u - 0.5)
         return phase_actions(self.problem, self.config.interaction, theta, z, k_explore)
