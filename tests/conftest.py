@@ -11,6 +11,7 @@ function compiles once; it is set in ``pytest_configure``, before any test modul
 from __future__ import annotations
 
 import atexit
+import functools
 import os
 import shutil
 import tempfile
@@ -25,6 +26,7 @@ from typer.testing import CliRunner
 import backends
 from backends import core
 from environments import get_environment
+from opeb_cli import evaluation
 from opeb_cli.checkpoint import Checkpoint, save_checkpoint
 from opeb_cli.config import Config, policy_sizes
 from opeb_cli.skillset import mlp_to_arrays
@@ -41,6 +43,18 @@ def pytest_configure(config: pytest.Config) -> None:
 @pytest.fixture
 def runner() -> CliRunner:
     return CliRunner()
+
+
+@pytest.fixture
+def short_fits(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every posterior fit of the protocol takes 200 steps (the protocol is otherwise as is).
+
+    For the tests that check what ``opeb eval`` reads and writes, not how many nats it finds:
+    the full 8,000-step fit takes about 25 s of two CPU cores even on a few hundred samples.
+    """
+    monkeypatch.setattr(
+        evaluation, "score_samples", functools.partial(evaluation.score_samples, steps=200)
+    )
 
 
 @pytest.fixture

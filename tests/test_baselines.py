@@ -93,7 +93,7 @@ def test_greedy_actions_match_what_the_evaluation_runs(make_checkpoint) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["vic", "gcrl", "eb"])
 def test_baseline_trains_counts_its_rollouts_and_is_evaluated(
-    algo: str, runner, tmp_path: Path
+    algo: str, runner, tmp_path: Path, short_fits
 ) -> None:
     out = tmp_path / algo
     result = runner.invoke(app, train_args(algo, out, 3))

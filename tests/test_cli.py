@@ -315,7 +315,9 @@ def test_envs_list_shows_sizes(runner) -> None:
 
 
 @pytest.mark.slow
-def test_smoke_preset_trains_and_evaluates_with_the_real_jax_backend(runner, workdir) -> None:
+def test_smoke_preset_trains_and_evaluates_with_the_real_jax_backend(
+    runner, workdir, short_fits
+) -> None:
     pytest.importorskip("jax")
     result = runner.invoke(app, [*SMOKE, "--out", "run"])
     assert result.exit_code == 0, result.output

@@ -86,7 +86,7 @@ def assert_same_arrays(arrays: dict[str, np.ndarray], reference: dict[str, np.nd
             np.testing.assert_array_equal(arrays[name], value, err_msg=name)
 
 
-def test_two_jax_processes_train_one_run(tmp_path: Path) -> None:
+def test_two_jax_processes_train_one_run(tmp_path: Path, short_fits) -> None:
     pytest.importorskip("jax")
     run = tmp_path / "run"
     flags = ["--backend", "jax", "--coordinator", f"127.0.0.1:{free_port()}",
@@ -107,7 +107,7 @@ def test_two_jax_processes_train_one_run(tmp_path: Path) -> None:
 
 
 def test_two_torchrun_ranks_train_the_run_of_one_process(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, short_fits
 ) -> None:
     pytest.importorskip("torch")
     torchrun = shutil.which("torchrun", path=str(Path(sys.executable).parent))

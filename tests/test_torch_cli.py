@@ -8,7 +8,6 @@ The posterior fit is shortened (``score_samples`` with 200 steps) to keep these 
 
 from __future__ import annotations
 
-import functools
 import json
 from pathlib import Path
 
@@ -20,20 +19,11 @@ pytest.importorskip("torch")
 
 from test_cli import assert_one_line_error, run_without_jax_or_torch  # noqa: E402
 
-from opeb_cli import evaluation  # noqa: E402
 from opeb_cli.app import app  # noqa: E402
 from opeb_cli.checkpoint import load_checkpoint  # noqa: E402
 from opeb_cli.skillset import Skillset  # noqa: E402
 
 TRAIN = ["train", "--preset", "smoke", "--set", "logging.checkpoint_every=1000"]
-
-
-@pytest.fixture
-def short_fits(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Every posterior fit of the protocol takes 200 steps (the protocol is otherwise as is)."""
-    monkeypatch.setattr(
-        evaluation, "score_samples", functools.partial(evaluation.score_samples, steps=200)
-    )
 
 
 @pytest.fixture
