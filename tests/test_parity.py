@@ -33,7 +33,6 @@ from backends.jax import replay as jax_replay  # noqa: E402
 from backends.torch import learner as torch_learner  # noqa: E402
 from backends.torch import per_parameter as torch_per_parameter  # noqa: E402
 from backends.torch.state import State  # noqa: E402
-from opeb_cli import evaluation  # noqa: E402
 from opeb_cli.app import app  # noqa: E402
 from opeb_cli.checkpoint import (  # noqa: E402
     Checkpoint,
@@ -421,16 +420,13 @@ def test_a_jax_run_folder_resumes_under_torch_from_the_command_line(
 
 
 def test_a_jax_trained_checkpoint_is_evaluated_and_drawn_with_torch(
-    jax_learners, runner, tmp_path, monkeypatch
+    jax_learners, runner, tmp_path, short_fits
 ) -> None:
     jl, start = jax_learners["pathwise"]
     jl.state, _ = jl.update(start, jax.random.PRNGKey(5))
     meta = {"config": jl.config.model_dump(mode="json"), "env": jl.config.env,
             "backend": "jax", "estimator": jl.config.estimator, "counters": {"updates": 1}}
     path = save_checkpoint(tmp_path / "run" / "run.ckpt", Checkpoint(meta, jl.arrays()))
-    monkeypatch.setattr(
-        evaluation, "score_samples", functools.partial(evaluation.score_samples, steps=200)
-    )
     result = runner.invoke(app, ["eval", str(path), "--samples", "1000", "--json",
                                  "--backend", "torch"])
     assert result.exit_code == 0, result.output
