@@ -5,7 +5,8 @@ Each built-in environment is a pure array-API function of an open-loop action an
 built-in names, :func:`get_environment` builds ``gym:ENV_ID[?options]`` through the Gymnasium
 adapter and plug-ins (entry points of the group ``opeb.environments``, or
 ``package.module:factory``) through :mod:`environments.plugins`; each spec is built once per
-process.
+process. An import path is imported only once :func:`allow_code` (the CLI's ``--env``) or
+:func:`allow_all_code` (``--trust-env``) allowed it.
 """
 
 from __future__ import annotations
@@ -21,6 +22,10 @@ from environments.plugins import (
     GYM_PREFIX,
     EnvironmentSpecError,
     UnknownEnvironmentError,
+    UntrustedEnvironmentError,
+    allow_all_code,
+    allow_code,
+    forget_allowed_code,
     parse_spec,
     plugin_sources,
 )
@@ -102,7 +107,11 @@ __all__ = [
     "NoiseSpec",
     "NonFiniteActionError",
     "UnknownEnvironmentError",
+    "UntrustedEnvironmentError",
+    "allow_all_code",
+    "allow_code",
     "canonical",
+    "forget_allowed_code",
     "get_environment",
     "listing",
     "names",

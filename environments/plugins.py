@@ -12,6 +12,14 @@ An environment is named by a *spec*, ``BASE[?key=value&...]``. ``BASE`` is one o
 
 - ``package.module:attribute``, imported directly.
 
+Importing a module runs its code, so an import path (and a Gymnasium id with a module part,
+``gym:package.module:Env``) is imported only where the user asked for it: the CLI calls
+:func:`allow_code` with the ``--env`` it was given and :func:`allow_all_code` for
+``--trust-env``; every other spec (read from a checkpoint, ``config.yaml``, a ``--config`` file,
+a run gathered by ``report --from``) that would import something raises
+:class:`UntrustedEnvironmentError` before anything is imported. Built-in names and the entry
+points of installed packages (which the user installed) need no permission.
+
 An entry point or import path names either an :class:`~environments.base.Environment` or a
 factory that returns one; the query's options are passed to the factory as keyword arguments,
 each value read as YAML (``n=60`` is the integer 60, ``scale=0.5`` a float, ``flag=true`` a bool).
@@ -21,12 +29,12 @@ from __future__ import annotations
 
 import importlib
 import re
+import reprlib
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
 
-import yaml
-
+from environments import safe_yaml
 from environments.base import Environment
 
 ENTRY_POINT_GROUP = "opeb.environments"
@@ -43,6 +51,45 @@ class UnknownEnvironmentError(KeyError):
 
 class EnvironmentSpecError(UnknownEnvironmentError):
     """An environment spec opeb cannot build as asked: bad options, a failing plug-in."""
+
+
+class UntrustedEnvironmentError(EnvironmentSpecError):
+    """A spec that would import code the user did not name on the command line."""
+
+
+_allowed_bases: set[str] = set()
+_allow_everything = False
+
+
+def allow_code(spec: str) -> None:
+    """Let the import path (or Gymnasium id) of ``spec`` be imported: the user named it."""
+    global _allowed_bases
+    _allowed_bases = {*_allowed_bases, parse_spec(spec).base}
+
+
+def allow_all_code() -> None:
+    """``--trust-env``: import whatever environment the files this process reads name."""
+    global _allow_everything
+    _allow_everything = True
+
+
+def forget_allowed_code() -> None:
+    """Back to importing nothing that was not allowed (for tests and long-lived processes)."""
+    global _allowed_bases, _allow_everything
+    _allowed_bases, _allow_everything = set(), False
+
+
+def check_code_allowed(base: str, module: str) -> None:
+    """Raise :class:`UntrustedEnvironmentError` unless importing ``module`` for ``base`` is
+    allowed; called before anything is imported."""
+    if _allow_everything or base in _allowed_bases:
+        return
+    raise UntrustedEnvironmentError(
+        f"environment {reprlib.repr(base)} would import the Python module "
+        f"{reprlib.repr(module)}, and it was not named with --env on the command line "
+        "(it came from a checkpoint, config.yaml, a --config file or a gathered run); opeb runs "
+        "code only where you ask: pass --env with it, or --trust-env if you trust that file"
+    )
 
 
 @dataclass(frozen=True)
@@ -76,14 +123,17 @@ def parse_spec(text: str) -> Spec:
         key, equals, value = item.partition("=")
         if not equals or not key.strip():
             raise EnvironmentSpecError(
-                f"environment {text!r}: option {item!r} is not key=value (e.g. {base}?n=60)"
+                f"environment {reprlib.repr(text)}: option {reprlib.repr(item)} is not key=value "
+                f"(e.g. {reprlib.repr(base)}?n=60)"
             )
         try:
-            options[key.strip()] = yaml.safe_load(value) if value else ""
-        except yaml.YAMLError:
+            options[key.strip()] = safe_yaml.load(value) if value else ""
+        except safe_yaml.YamlError:
             options[key.strip()] = value
     if not base:
-        raise EnvironmentSpecError(f"environment {text!r} has no name before its options")
+        raise EnvironmentSpecError(
+            f"environment {reprlib.repr(text)} has no name before its options"
+        )
     return Spec(base, options)
 
 
@@ -119,8 +169,10 @@ def build_plugin(spec: Spec) -> Environment | None:
     target = next((s.target for s in plugin_sources() if s.name == spec.base), None)
     if target is None and not is_import_path(spec.base):
         return None
+    module_name, _, attribute = (target or spec.base).partition(":")
+    if target is None:
+        check_code_allowed(spec.base, module_name)
     target = target or spec.base
-    module_name, _, attribute = target.partition(":")
     try:
         obj: Any = importlib.import_module(module_name)
         for part in attribute.split("."):

@@ -24,11 +24,13 @@ import backends
 import environments
 import presets
 from backends.core import count_parameters
+from opeb_cli import preflight
 from opeb_cli.algos import check_backend
 from opeb_cli.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from opeb_cli.config import policy_sizes_of
 from opeb_cli.distributed import DistributedSetupError
 from opeb_cli.resolve import ConfigError, describe_validation_error, resolve_config
+from opeb_cli.run_lock import RunLockError, refuse_if_training
 from opeb_cli.skillset import Skillset
 from opeb_cli.training import (
     RunDirError,
@@ -51,7 +53,24 @@ USER_ERRORS = (
     environments.UnknownEnvironmentError,
     presets.UnknownPresetError,
     DistributedSetupError,
+    RunLockError,
+    environments.NonFiniteActionError,
 )
+
+TRUST_ENV_HELP = (
+    "Import the Python code (module:factory, gym:module:Env) that an environment read from a "
+    "checkpoint, config file or gathered run names; without it only an --env you type is "
+    "imported."
+)
+TrustEnv = Annotated[bool, typer.Option("--trust-env", help=TRUST_ENV_HELP)]
+
+
+def _allow_code(envs: list[str], trust_env: bool) -> None:
+    """Code runs only where the user asked for it: the --env values given, or --trust-env."""
+    for name in envs:
+        environments.allow_code(name)
+    if trust_env:
+        environments.allow_all_code()
 
 
 class _Group(TyperGroup):
@@ -136,6 +155,7 @@ def train(
         int | None,
         typer.Option(help="Several processes: this one's index (default: JAX_PROCESS_ID or RANK)."),
     ] = None,
+    trust_env: TrustEnv = False,
 ) -> None:
     """Train a skillset; writes config.yaml, metrics.jsonl and run.ckpt into the run folder.
 
@@ -158,6 +178,7 @@ def train(
     --process-id, or under torchrun; process 0 writes the run folder (opeb devices).
     """
     flags = (coordinator, num_processes, process_id)
+    _allow_code([env] if env is not None else [], trust_env)
     if resume is not None:
         from opeb_cli.resume import plan_resume
 
@@ -186,6 +207,7 @@ def train(
         return
     config = resolve_config(env, preset, config_file, sets or [], seed, backend, algo)
     check_backend(config)
+    preflight.check_fits(config, environments.get_environment(config.env))
     learner = backends.get_backend(config.backend)
     learner.check()
     run_dir = out if out is not None else default_run_dir(config)
@@ -219,10 +241,12 @@ def evaluate(
         str | None,
         typer.Option(help="jax or torch: fits the posterior; default: the one that trained."),
     ] = None,
+    trust_env: TrustEnv = False,
 ) -> None:
     """Measure I^V(Z; S_n) in nats with a fresh posterior (docs/evaluation.md); writes eval.json."""
     from opeb_cli import evaluation
 
+    _allow_code([], trust_env)
     ckpt, skillset, path = _open_skillset(checkpoint)
     backend = backend or ckpt.meta.get("backend") or "jax"
     result = evaluation.evaluate_skillset(skillset, samples, seed, backend=backend)
@@ -245,9 +269,12 @@ def evaluate(
         "checkpoint": str(path),
     })
     try:
+        refuse_if_training(path.parent, "eval.json is not written into it")
         (path.parent / "eval.json").write_text(json.dumps(report, indent=2) + "\n", "utf-8")
     except OSError as error:
         typer.echo(f"note: eval.json not written ({error.strerror})", err=True)
+    except RunLockError as error:
+        typer.echo(f"note: {error}", err=True)
     if dump is not None:
         # The same seed draws the same skills and noise: these are the samples just scored.
         evaluation.write_samples(dump, evaluation.collect_samples(skillset, samples, seed))
@@ -289,13 +316,20 @@ def viz_entropies(
         str | None,
         typer.Option(help="jax or torch: runs the policy; default: the one that trained."),
     ] = None,
+    trust_env: TrustEnv = False,
 ) -> None:
-    """Draw H(S_n), H(S_n | Z) and H(Z) with H(Z | S_n), as the paper's figures 6 to 9."""
+    """Draw H(S_n), H(S_n | Z) and H(Z) with H(Z | S_n), as the paper's figures 6 to 9.
+
+    Without CKPT: the latest finished run of the runs folder (runs/ or $OPEB_RUNS_DIR), named.
+    """
     console = Console()
+    _allow_code([], trust_env)
     if checkpoint is None:
         checkpoint = latest_checkpoint(runs_root())
         console.print(f"using the latest run: {checkpoint}", markup=False, highlight=False)
     ckpt, skillset, path = _open_skillset(checkpoint)
+    if out is None:
+        refuse_if_training(path.parent, "pass --out to draw it elsewhere")
     from backends.arrays import on_backend
     from opeb_cli import plots
 
@@ -350,6 +384,7 @@ def report(
         typer.Option("--from", help="Also gather every run folder under this folder."),
     ] = None,
     out: Annotated[Path, typer.Option(help="Report folder (runs/ inside it).")] = Path("report"),
+    trust_env: TrustEnv = False,
 ) -> None:
     """Train (or gather) seeds x algorithms x environments; write Table 1 and a nats plot.
 
@@ -359,6 +394,7 @@ def report(
     from opeb_cli import report as reporting
 
     console = Console()
+    _allow_code(env or [], trust_env)
     envs = env if env is not None else ([] if gather else ["four-rooms"])
     budgets = reporting.parse_updates(updates or [])
     configs = reporting.plan_configs(
@@ -445,6 +481,7 @@ def envs_check(
     """
     from environments.check import check_environment
 
+    environments.allow_code(name)  # the user named it: importing it is what they asked for
     env = environments.get_environment(name)
     findings = check_environment(env)
     table = Table("check", "result", "what it found", title=f"opeb envs check {name}")

@@ -47,7 +47,10 @@ and turns every problem into one :class:`CheckpointError` line.
 from __future__ import annotations
 
 import json
+import math
 import os
+import reprlib
+import stat
 import struct
 import tempfile
 import zipfile
@@ -133,7 +136,13 @@ def fsync_folder(folder: Path) -> None:
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
-    """Read a checkpoint; raise :class:`CheckpointError` with one clear line on any problem."""
+    """Read a checkpoint; raise :class:`CheckpointError` with one clear line on any problem.
+
+    Reading is bounded before anything large is read: only a regular file is opened (a device
+    such as ``/dev/zero`` never ends); its members may not claim more bytes than the file holds
+    (opeb writes them uncompressed, so a member that inflates is a zip bomb); the meta is read
+    first, and the file may be no larger than :func:`size_bound` of the config it holds.
+    """
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
@@ -142,39 +151,130 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         if not candidate.exists():
             raise CheckpointError(f"{str(path)!r} is a folder without a run.ckpt")
         path = candidate
-    if not zipfile.is_zipfile(path):
-        raise CheckpointError(
-            f"{str(path)!r} is not an opeb checkpoint (not a complete .npz archive)"
-        )
+    where = repr(str(path))
     try:
-        with np.load(path, allow_pickle=False) as archive:
-            if META_KEY not in archive.files:
-                raise CheckpointError(f"{str(path)!r} is not an opeb checkpoint (no {META_KEY})")
-            members = {name: archive[name] for name in archive.files}
+        info = path.stat()
+    except OSError as error:
+        raise CheckpointError(f"{where} cannot be read: {error.strerror or error}") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise CheckpointError(f"{where} is not an opeb checkpoint (not a regular file)")
+    if info.st_size > MAX_FILE:
+        raise CheckpointError(f"{where} is {info.st_size:,} bytes, more than any checkpoint")
+    try:
+        with path.open("rb") as stream:
+            if not zipfile.is_zipfile(stream):
+                raise CheckpointError(
+                    f"{where} is not an opeb checkpoint (not a complete .npz archive)"
+                )
+            with zipfile.ZipFile(stream) as archive:
+                _check_member_sizes(archive, info.st_size, where)
+            stream.seek(0)
+            with np.load(stream, allow_pickle=False) as archive:
+                if META_KEY not in archive.files:
+                    raise CheckpointError(f"{where} is not an opeb checkpoint (no {META_KEY})")
+                meta = _read_meta(archive[META_KEY], where)
+                bound = size_bound(meta)
+                if bound is not None and info.st_size > bound:
+                    raise CheckpointError(
+                        f"{where} is {info.st_size:,} bytes, more than the {bound:,} that a "
+                        "checkpoint of its config can hold"
+                    )
+                arrays = {name: archive[name] for name in archive.files if name != META_KEY}
     except CheckpointError:
         raise
     except UNREADABLE as error:
-        raise CheckpointError(f"{str(path)!r} could not be read as a checkpoint: {error}") from None
-    for name, value in members.items():
+        raise CheckpointError(f"{where} could not be read as a checkpoint: {error}") from None
+    for name, value in arrays.items():
         # np.load hands back the raw bytes of a member that is not a .npy array.
         if not isinstance(value, np.ndarray):
-            raise CheckpointError(f"{str(path)!r}: its member {name!r} is not a NumPy array")
-    try:
-        meta = json.loads(members.pop(META_KEY).tobytes().decode("utf-8"))
-    except ValueError as error:
-        raise CheckpointError(f"{str(path)!r} could not be read as a checkpoint: {error}") from None
-    arrays = members
+            raise CheckpointError(f"{where}: its member {name!r} is not a NumPy array")
+        if value.dtype.kind in "fc" and not np.all(np.isfinite(value)):
+            raise CheckpointError(f"{where}: its array {name!r} holds NaN or infinite values")
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise CheckpointError(f"{str(path)!r} is not an opeb checkpoint (wrong format tag)")
+        raise CheckpointError(f"{where} is not an opeb checkpoint (wrong format tag)")
     version = meta.get("version")
     if version != VERSION:
         newer = isinstance(version, int) and version > VERSION
         hint = " (written by a newer opeb; upgrade to read it)" if newer else ""
         raise CheckpointError(
-            f"{str(path)!r} has checkpoint format version {version!r}; "
+            f"{where} has checkpoint format version {reprlib.repr(version)}; "
             f"this opeb reads version {VERSION}{hint}"
         )
     for key, kind in (("config", dict), ("counters", dict), ("env", str)):
         if key in meta and not isinstance(meta[key], kind):
-            raise CheckpointError(f"{str(path)!r}: its {key!r} is not a {kind.__name__}")
+            raise CheckpointError(f"{where}: its {key!r} is not a {kind.__name__}")
+    _check_counters(meta.get("counters", {}), where)
     return Checkpoint(meta=meta, arrays=arrays)
+
+
+MAX_FILE = 64 << 30  # bytes: above every size_bound of a config that fits in memory (preflight)
+MAX_META = 16 << 20  # bytes of the JSON meta: a config and counters are a few kilobytes
+COUNTS = ("updates", "skills_executed", "primitive_steps")
+
+
+def _check_member_sizes(archive: zipfile.ZipFile, file_size: int, where: str) -> None:
+    claimed = sum(member.file_size for member in archive.infolist())
+    if claimed > file_size + (1 << 20):
+        raise CheckpointError(
+            f"{where} is not an opeb checkpoint: its members claim {claimed:,} bytes, more than "
+            f"the file's {file_size:,} (opeb writes them uncompressed)"
+        )
+    meta = next((m for m in archive.infolist() if m.filename == f"{META_KEY}.npy"), None)
+    if meta is not None and meta.file_size > MAX_META:
+        raise CheckpointError(f"{where}: its {META_KEY} is {meta.file_size:,} bytes, too large")
+
+
+def _read_meta(raw: Any, where: str) -> Any:
+    if not isinstance(raw, np.ndarray):
+        raise CheckpointError(f"{where}: its member {META_KEY!r} is not a NumPy array")
+    try:
+        return json.loads(raw.tobytes().decode("utf-8"))
+    except (ValueError, RecursionError) as error:
+        raise CheckpointError(f"{where} could not be read as a checkpoint: {error}") from None
+
+
+def _check_counters(counters: dict[str, Any], where: str) -> None:
+    """The counters a resume and ``opeb eval`` read: whole numbers >= 0, finite seconds."""
+    for key in COUNTS:
+        value = counters.get(key, 0)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise CheckpointError(
+                f"{where}: its counter {key!r} is {reprlib.repr(value)}, not a whole number >= 0"
+            )
+    seconds = counters.get("train_seconds", 0.0)
+    if (
+        not isinstance(seconds, int | float)
+        or isinstance(seconds, bool)
+        or not 0 <= seconds < math.inf
+    ):
+        raise CheckpointError(
+            f"{where}: its counter 'train_seconds' is {reprlib.repr(seconds)}, "
+            "not a number of seconds >= 0"
+        )
+
+
+def size_bound(meta: Any) -> int | None:
+    """The most bytes a checkpoint of the config in ``meta`` can take, or ``None`` if the meta
+    holds no config this opeb can size (its reader then refuses it with its own message).
+
+    Generous by design: four times the replay buffer, plus 16 bytes (a value, two optimiser
+    moments and room to spare) per scalar of every network, once per policy parameter for the
+    per-parameter estimator (its parameter-specific copies), plus 64 MiB.
+    """
+    if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
+        return None
+    import environments
+    from backends.core import count_parameters
+    from opeb_cli.config import Config, policy_sizes_of
+    from opeb_cli.preflight import network_scalars
+
+    try:
+        config = Config.model_validate(meta["config"])
+        env = environments.get_environment(config.env)
+    except (ValueError, environments.UnknownEnvironmentError):
+        return None
+    replay = config.interaction.replay_capacity * (2 * env.obs_dim + env.action_dim) * 4
+    copies = 1
+    if config.estimator == "per-parameter":
+        copies += count_parameters(policy_sizes_of(config, env))
+    return (64 << 20) + 4 * replay + 16 * copies * network_scalars(config, env)

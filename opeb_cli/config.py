@@ -6,14 +6,50 @@ overrides. Names are plain words; the docstrings map them to the paper's symbols
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal, get_args, get_origin
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+
+# Bounds on sizes that pass validation but could never run. Each is far above any useful value
+# and keeps the arrays it shapes addressable; what a machine's memory can hold is checked before
+# a run starts, against the whole config (opeb_cli.preflight).
+MAX_WIDTH = 16_384  # a hidden layer: a 16,384 x 16,384 float32 matrix is already 1 GiB
+MAX_BATCH = 1 << 24  # skills, transitions or samples in one array (16.8 million)
+MAX_MEMBERS = 1_024  # networks in an ensemble, candidates, latent dimensions, groups
+MAX_STEP_COUNT = 2**31 - 1  # optimiser and schedule step counters are int32 in the backends
+
+Width = Annotated[int, Field(ge=1, le=MAX_WIDTH)]
 
 
 class _Section(BaseModel):
     # NaN and infinity are refused everywhere: no setting of a run means "unbounded" by them.
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_booleans_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        """``true`` is not the number 1: a number field (or list of numbers) refuses booleans."""
+        annotation = cls.model_fields[info.field_name].annotation
+        if _takes_numbers(annotation) and (
+            isinstance(value, bool)
+            or (isinstance(value, list) and any(isinstance(item, bool) for item in value))
+        ):
+            raise ValueError("expected a number, not a boolean")
+        return value
+
+
+def _takes_numbers(annotation: Any) -> bool:
+    """Whether a field's type is a number (or a list of numbers) and not a boolean."""
+    if annotation in (int, float):
+        return True
+    origin, args = get_origin(annotation), get_args(annotation)
+    if origin is Annotated:
+        return _takes_numbers(args[0])
+    if origin is list:
+        return bool(args) and _takes_numbers(args[0])
+    if args and bool not in args:  # float | None
+        return any(_takes_numbers(arg) for arg in args if arg is not type(None))
+    return False
 
 
 class BudgetConfig(_Section):
@@ -27,10 +63,16 @@ class BudgetConfig(_Section):
 
 class InteractionConfig(_Section):
     skills_per_phase: int = Field(
-        256, ge=1, description="Skills executed in each phase 1 (greedily unless explore_scale)."
+        256,
+        ge=1,
+        le=MAX_BATCH,
+        description="Skills executed in each phase 1 (greedily unless explore_scale).",
     )
     replay_capacity: int = Field(
-        4096, ge=1, description="Transitions (s0, a, s_n) kept in the replay buffer (FIFO)."
+        4096,
+        ge=1,
+        le=MAX_BATCH,
+        description="Transitions (s0, a, s_n) kept in the replay buffer (FIFO).",
     )
     recent_fraction: float = Field(
         0.5, ge=0, le=1, description="Share of each replay batch drawn from the newest phase."
@@ -51,6 +93,7 @@ class InteractionConfig(_Section):
     explore_groups: int = Field(
         4,
         ge=1,
+        le=MAX_MEMBERS,
         description="Perturbed skillsets (fresh noise each phase) sharing a phase's exploring "
         "skills equally.",
     )
@@ -79,7 +122,9 @@ def exploring_layout(interaction: InteractionConfig) -> tuple[int, int]:
 
 
 class PolicyConfig(_Section):
-    hidden: list[int] = Field([32], description="Hidden widths of the skill-conditioned policy pi.")
+    hidden: list[Width] = Field(
+        [32], description="Hidden widths of the skill-conditioned policy pi."
+    )
     activation: Literal["tanh", "relu", "elu"] = "tanh"
     init_scale: float = Field(
         0.1,
@@ -92,12 +137,17 @@ class PolicyConfig(_Section):
     lr_final_fraction: float = Field(
         1.0, gt=0, le=1, description="Step size decays linearly to lr x this by the last update."
     )
-    batch: int = Field(256, ge=1, description="Skills per skillset (inner-actor) step.")
+    batch: int = Field(
+        256, ge=1, le=MAX_BATCH, description="Skills per skillset (inner-actor) step."
+    )
     optimizer: Literal["adam", "sgd"] = Field(
         "adam", description="Update rule of the inner actor on theta."
     )
     steps_per_update: int = Field(
-        5, ge=1, description="Inner-actor steps per update, spread over the reward-function steps."
+        5,
+        ge=1,
+        le=MAX_MEMBERS,
+        description="Inner-actor steps per update, spread over the reward-function steps.",
     )
 
 
@@ -111,17 +161,33 @@ class SkillSideConfig(_Section):
     lr: float = Field(1e-2, gt=0, description="Step size of the outer actor f_psi (on log l).")
     learn: bool = Field(True, description="Let the outer bandit move l; false keeps it fixed.")
 
+    @model_validator(mode="after")
+    def _initial_within_bounds(self) -> SkillSideConfig:
+        if not self.minimum <= self.initial <= self.maximum:
+            raise ValueError(
+                f"minimum <= initial <= maximum must hold (got minimum={self.minimum:g}, "
+                f"initial={self.initial:g}, maximum={self.maximum:g})"
+            )
+        return self
+
 
 class RewardConfig(_Section):
     latent_dim: int = Field(
-        2, ge=1, description="Dimension of z_n, the latent of p_eta and p_alpha."
+        2, ge=1, le=MAX_MEMBERS, description="Dimension of z_n, the latent of p_eta and p_alpha."
     )
-    hidden: list[int] = Field([64, 64], description="Hidden widths of p_eta, p_alpha, q_phi, Q_KL.")
+    hidden: list[Width] = Field(
+        [64, 64], description="Hidden widths of p_eta, p_alpha, q_phi, Q_KL."
+    )
     activation: Literal["tanh", "relu", "elu"] = "elu"
     batch: int = Field(
-        128, ge=1, description="Skills and replay transitions per reward-function step."
+        128,
+        ge=1,
+        le=MAX_BATCH,
+        description="Skills and replay transitions per reward-function step.",
     )
-    inner_steps: int = Field(40, ge=1, description="Reward-function steps per update (Eq. 7).")
+    inner_steps: int = Field(
+        40, ge=1, le=MAX_MEMBERS, description="Reward-function steps per update (Eq. 7)."
+    )
     lr: float = Field(
         1e-3, gt=0, description="Adam step size of the latent model, abstraction, posterior."
     )
@@ -133,7 +199,10 @@ class RewardConfig(_Section):
         description="Floor of log std of p_eta and p_alpha, whose means lie in [-1, 1].",
     )
     kl_critics: int = Field(
-        4, ge=1, description="KL critics in the ensemble (each fitted to its own replay batch)."
+        4,
+        ge=1,
+        le=MAX_MEMBERS,
+        description="KL critics in the ensemble (each fitted to its own replay batch).",
     )
     kl_warmup_steps: int = Field(
         0,
@@ -158,12 +227,20 @@ class RewardConfig(_Section):
 class PerParameterConfig(_Section):
     noise: float = Field(0.05, gt=0, description="Std of the noisy value theta~_i of candidate i.")
     candidates: int = Field(
-        1, ge=1, description="Antithetic candidate pairs per parameter copy per step."
+        1,
+        ge=1,
+        le=MAX_MEMBERS,
+        description="Antithetic candidate pairs per parameter copy per step.",
     )
     inner_steps: int = Field(
-        5, ge=1, description="Fine-tuning steps of each copy's reward functions per update."
+        5,
+        ge=1,
+        le=MAX_MEMBERS,
+        description="Fine-tuning steps of each copy's reward functions per update.",
     )
-    batch: int = Field(64, ge=1, description="Skills and replay transitions per copy per step.")
+    batch: int = Field(
+        64, ge=1, le=MAX_BATCH, description="Skills and replay transitions per copy per step."
+    )
     copy_lr: float = Field(
         1e-5, ge=0, description="Step size of the copies' fine-tuning; 0 keeps them warm-started."
     )
@@ -185,12 +262,18 @@ class VicConfig(_Section):
         "policy-gradient exploration); evaluation runs the greedy action.",
     )
     skills_per_update: int = Field(
-        128, ge=1, description="Skills per update, each executed twice (antithetic noise)."
+        128,
+        ge=1,
+        le=MAX_BATCH,
+        description="Skills per update, each executed twice (antithetic noise).",
     )
     posterior_steps: int = Field(
-        20, ge=1, description="Adam steps of q(z | s_n) per update on that update's rollouts."
+        20,
+        ge=1,
+        le=MAX_MEMBERS,
+        description="Adam steps of q(z | s_n) per update on that update's rollouts.",
     )
-    posterior_hidden: list[int] = Field(
+    posterior_hidden: list[Width] = Field(
         [64, 64], description="Hidden widths of the posterior's two halves (s_n to latent, on)."
     )
     posterior_lr: float = Field(1e-3, gt=0, description="Adam step size of the posterior.")
@@ -218,12 +301,15 @@ class GcrlConfig(_Section):
         0.3, gt=0, description="Std of the Gaussian noise on the policy's pre-squash output."
     )
     skills_per_update: int = Field(
-        128, ge=1, description="Goals per update, each executed twice (antithetic noise)."
+        128,
+        ge=1,
+        le=MAX_BATCH,
+        description="Goals per update, each executed twice (antithetic noise).",
     )
     vae_steps: int = Field(
-        20, ge=1, description="Adam steps of the VAE per update (image tasks; RIG)."
+        20, ge=1, le=MAX_MEMBERS, description="Adam steps of the VAE per update (image tasks; RIG)."
     )
-    vae_hidden: list[int] = Field([64, 64], description="Hidden widths of the VAE's networks.")
+    vae_hidden: list[Width] = Field([64, 64], description="Hidden widths of the VAE's networks.")
     vae_lr: float = Field(1e-3, gt=0, description="Adam step size of the VAE.")
     vae_beta: float = Field(1.0, gt=0, description="Weight of the VAE's KL term.")
 
@@ -235,21 +321,28 @@ class EbConfig(_Section):
         0.05, gt=0, description="Std of the perturbation of one parameter in a candidate."
     )
     skills_per_candidate: int = Field(
-        32, ge=2, description="Skills each candidate executes from s0 (every one is counted)."
+        32,
+        ge=2,
+        le=MAX_BATCH,
+        description="Skills each candidate executes from s0 (every one is counted).",
     )
     shared_skills: int = Field(
         256,
         ge=2,
+        le=MAX_BATCH,
         description="Skills of the greedy skillset executed per update to fit the "
         "shared posterior every candidate's posterior starts from.",
     )
     shared_steps: int = Field(
-        20, ge=1, description="Adam steps of the shared posterior per update."
+        20, ge=1, le=MAX_MEMBERS, description="Adam steps of the shared posterior per update."
     )
     candidate_steps: int = Field(
-        5, ge=0, description="Adam steps that fit each candidate's own posterior to its rollouts."
+        5,
+        ge=0,
+        le=MAX_MEMBERS,
+        description="Adam steps that fit each candidate's own posterior to its rollouts.",
     )
-    posterior_hidden: list[int] = Field(
+    posterior_hidden: list[Width] = Field(
         [32, 32], description="Hidden widths of the posterior's two halves."
     )
     posterior_lr: float = Field(1e-3, gt=0, description="Adam step size of every posterior fit.")
@@ -263,11 +356,14 @@ class LoggingConfig(_Section):
     quick_eval_every: int = Field(
         50, ge=1, description="Updates between quick independent I^V checks."
     )
-    quick_eval_samples: int = Field(10000, ge=100, description="Fresh skills in a quick I^V check.")
+    quick_eval_samples: int = Field(
+        10000, ge=100, le=MAX_BATCH, description="Fresh skills in a quick I^V check."
+    )
     checkpoint_every: int = Field(50, ge=1, description="Updates between checkpoints.")
     keep_checkpoints: int = Field(
         3,
         ge=1,
+        le=MAX_MEMBERS,
         description="Checkpoints a run folder keeps: run.ckpt, the latest, and the ones before "
         "it in checkpoints/update-NNNNNN.ckpt.",
     )
@@ -299,6 +395,26 @@ class Config(_Section):
     vic: VicConfig = VicConfig()
     gcrl: GcrlConfig = GcrlConfig()
     logging: LoggingConfig = LoggingConfig()
+
+    @model_validator(mode="after")
+    def _step_counters_fit(self) -> Config:
+        counted = {
+            "opeb": [
+                (self.reward.inner_steps, "reward.inner_steps"),
+                (self.per_parameter.inner_steps, "per_parameter.inner_steps"),
+            ],
+            "eb": [(self.eb.shared_steps, "eb.shared_steps")],
+            "vic": [(self.vic.posterior_steps, "vic.posterior_steps")],
+            "gcrl": [(self.gcrl.vae_steps, "gcrl.vae_steps")],
+        }[self.algo]
+        steps, key = max((self.policy.steps_per_update, "policy.steps_per_update"), *counted)
+        if self.budget.updates * steps > MAX_STEP_COUNT:
+            raise ValueError(
+                f"budget.updates={self.budget.updates} x {key}={steps} optimiser steps exceed "
+                f"the {MAX_STEP_COUNT:,} a step counter holds; budget.updates may be at most "
+                f"{MAX_STEP_COUNT // steps:,}"
+            )
+        return self
 
     @model_validator(mode="after")
     def _exploration_is_opeb_only(self) -> Config:

@@ -9,15 +9,16 @@ the problem and, where there is a closed set, the valid choices.
 
 from __future__ import annotations
 
+import reprlib
+import stat
 from pathlib import Path
 from typing import Any
 
-import yaml
 from pydantic import BaseModel, ValidationError
 
 import environments
 import presets
-from environments import plugins
+from environments import plugins, safe_yaml
 from opeb_cli.config import Config
 
 
@@ -25,9 +26,15 @@ class ConfigError(ValueError):
     """A training configuration that cannot be built from the user's input."""
 
 
-# What yaml.safe_load raises on bad text: syntax errors, impossible timestamps such as
-# 2001-13-45 (ValueError from the date constructor), nesting deeper than Python's stack.
-YAML_ERRORS = (yaml.YAMLError, ValueError, RecursionError)
+# How the user's input is quoted in a message: long values and deep structures cut short.
+_QUOTE = reprlib.Repr()
+_QUOTE.maxlevel, _QUOTE.maxstring, _QUOTE.maxother = 3, 60, 60
+_QUOTE.maxlist = _QUOTE.maxtuple = _QUOTE.maxdict = _QUOTE.maxset = 6
+
+
+def quote(value: Any) -> str:
+    """``repr(value)``, cut to a few dozen characters however large ``value`` is."""
+    return _QUOTE.repr(value)
 
 
 def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
@@ -42,17 +49,19 @@ def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]
 
 
 def parse_sets(sets: list[str]) -> dict[str, Any]:
-    """Turn ``["a.b=1", ...]`` into a nested mapping; each value is read with ``yaml.safe_load``."""
+    """Turn ``["a.b=1", ...]`` into a nested mapping; each value is read as YAML (safe_yaml)."""
     layer: dict[str, Any] = {}
     for item in sets:
         key, equals, text = item.partition("=")
         parts = key.strip().split(".")
         if not equals or not all(parts):
-            raise ConfigError(f"--set {item!r}: expected key.path=value, e.g. reward.batch=64")
+            raise ConfigError(
+                f"--set {quote(item)}: expected key.path=value, e.g. reward.batch=64"
+            )
         try:
-            value = yaml.safe_load(text)
-        except YAML_ERRORS:
-            raise ConfigError(f"--set {item!r}: the value is not valid YAML") from None
+            value = safe_yaml.load(text)
+        except safe_yaml.YamlError as error:
+            raise ConfigError(f"--set {quote(item)}: the value is refused: {error}") from None
         for part in reversed(parts):
             value = {part: value}
         layer = deep_merge(layer, value)
@@ -60,24 +69,36 @@ def parse_sets(sets: list[str]) -> dict[str, Any]:
 
 
 def read_config_file(path: Path) -> dict[str, Any]:
-    """The mapping in a YAML config file (empty file: no settings)."""
+    """The mapping in a YAML config file (empty file: no settings).
+
+    Only a regular file of at most ``safe_yaml.MAX_TEXT`` bytes is read (a device such as
+    ``/dev/zero`` never ends), through :func:`environments.safe_yaml.load`.
+    """
+    where = f"config file {str(path)!r}"
     try:
-        text = path.read_text("utf-8")
+        info = path.stat()
     except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} does not exist") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise ConfigError(f"config file {str(path)!r} cannot be read: {error}") from None
-    try:
-        data = yaml.safe_load(text)
-    except YAML_ERRORS as error:
-        mark = getattr(error, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        problem = getattr(error, "problem", None) or (
-            str(error) if isinstance(error, ValueError) else "invalid syntax"
+        raise ConfigError(f"{where} does not exist") from None
+    except OSError as error:
+        raise ConfigError(f"{where} cannot be read: {error.strerror or error}") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise ConfigError(f"{where} is not a regular file")
+    if info.st_size > safe_yaml.MAX_TEXT:
+        raise ConfigError(
+            f"{where} is {info.st_size:,} bytes; a config file holds at most "
+            f"{safe_yaml.MAX_TEXT:,}"
         )
-        message = f"config file {str(path)!r} is not valid YAML{where}: {problem}"
-        raise ConfigError(message) from None
-    return _mapping(data, f"config file {str(path)!r}")
+    try:
+        with path.open("r", encoding="utf-8") as stream:
+            text = stream.read(safe_yaml.MAX_TEXT + 1)
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"{where} cannot be read: {error}") from None
+    try:
+        data = safe_yaml.load(text)
+    except safe_yaml.YamlError as error:
+        verdict = "" if str(error).startswith("not valid YAML") else "refused: "
+        raise ConfigError(f"{where} is {verdict}{error}") from None
+    return _mapping(data, where)
 
 
 def resolve_config(
@@ -164,11 +185,12 @@ def describe_validation_error(error: ValidationError) -> str:
         parent = ".".join(loc[:-1])
         where = f" of {parent!r}" if parent else ""
         valid = ", ".join(_fields_at(Config, loc[:-1]))
-        message = f"unknown config key {path!r}; valid keys{where}: {valid}"
+        message = f"unknown config key {quote(path)}; valid keys{where}: {valid}"
+    elif first["type"] == "value_error":  # a validator's own message says what it got
+        problem = first["msg"].removeprefix("Value error, ")
+        message = f"config key {quote(path)}: {problem}" if path else f"config: {problem}"
     else:
-        got = repr(first["input"])
-        got = got if len(got) <= 60 else got[:57] + "..."
-        message = f"config key {path!r}: {first['msg']} (got {got})"
+        message = f"config key {quote(path)}: {first['msg']} (got {quote(first['input'])})"
     more = len(problems) - 1
     return message + (f" (and {more} more problem{'s' if more > 1 else ''})" if more else "")
 

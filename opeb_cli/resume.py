@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import reprlib
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +47,7 @@ class ResumePlan:
     checkpoint_path: Path
     checkpoint: Checkpoint
     config: Config
+    fingerprint: tuple[int, int, int] | None = None  # the checkpoint file as it was read
 
     @property
     def updates(self) -> int:
@@ -88,6 +90,7 @@ def plan_resume(
                 " (change budget.* or logging.* with --set)"
             )
     run_dir, file = locate(path)
+    fingerprint = file_fingerprint(file)
     checkpoint = load_checkpoint(file)
     where = repr(str(file))
     try:
@@ -102,8 +105,8 @@ def plan_resume(
         environments.get_environment(old.env)
     except environments.UnknownEnvironmentError as error:
         raise CheckpointError(
-            f"{where} is a checkpoint of environment {old.env!r}, which cannot be built here: "
-            f"{error}"
+            f"{where} is a checkpoint of environment {reprlib.repr(old.env)}, which cannot be "
+            f"built here: {error}"
         ) from None
     if checkpoint.meta.get("env", old.env) != old.env:
         raise CheckpointError(
@@ -143,7 +146,22 @@ def plan_resume(
             f"the run's time budget of {config.budget.seconds:g} s is spent ({spent:.0f} s "
             "trained); extend it with --set budget.seconds=S, or budget.seconds=null"
         )
-    return ResumePlan(run_dir=run_dir, checkpoint_path=file, checkpoint=checkpoint, config=config)
+    return ResumePlan(
+        run_dir=run_dir,
+        checkpoint_path=file,
+        checkpoint=checkpoint,
+        config=config,
+        fingerprint=fingerprint,
+    )
+
+
+def file_fingerprint(path: Path) -> tuple[int, int, int] | None:
+    """``(inode, size, mtime_ns)`` of ``path``: it changes whenever a checkpoint is rewritten."""
+    try:
+        info = path.stat()
+    except OSError:
+        return None
+    return info.st_ino, info.st_size, info.st_mtime_ns
 
 
 def changed_keys(old: Any, new: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:

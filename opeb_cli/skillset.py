@@ -17,13 +17,21 @@ through a missing one gives NaN skills, which the figures leave out.
 
 from __future__ import annotations
 
+import math
+import reprlib
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from backends import core
-from environments import Environment, UnknownEnvironmentError, get_environment, names
+from environments import (
+    Environment,
+    EnvironmentSpecError,
+    UnknownEnvironmentError,
+    get_environment,
+    names,
+)
 from opeb_cli.checkpoint import Checkpoint, CheckpointError
 from opeb_cli.config import Config, policy_sizes_of, policy_start_input
 
@@ -51,6 +59,18 @@ def mlp_to_arrays(layers: list[tuple[Any, Any]], prefix: str) -> dict[str, np.nd
     return out
 
 
+SIDE_SLACK = 1.001  # float32 rounding of log l at a bound
+
+
+def _side_bounds(config: Config) -> tuple[float, float]:
+    """Where a checkpoint's skill side can lie: the outer actor's clip for OPEB (or its fixed
+    initial side), a baseline's own fixed cube (the goal cube of GCRL) otherwise."""
+    sides = [config.skill_side.minimum, config.skill_side.maximum, config.skill_side.initial]
+    if config.algo != "opeb":
+        sides += [config.gcrl.goal_side, 1.0, 2.0]
+    return min(sides) / SIDE_SLACK, max(sides) * SIDE_SLACK
+
+
 @dataclass
 class Skillset:
     """The frozen skillset ``(l, theta)`` of a checkpoint plus its training reward functions."""
@@ -66,20 +86,30 @@ class Skillset:
         config = Config.model_validate(checkpoint.config)
         try:
             env = get_environment(config.env)
+        except EnvironmentSpecError as error:  # refused (not trusted), or failed to build
+            raise CheckpointError(f"the checkpoint's {error}") from None
         except UnknownEnvironmentError:
             raise CheckpointError(
-                f"checkpoint of environment {config.env!r}, which this opeb does not have "
+                f"checkpoint of environment {reprlib.repr(config.env)}, which this opeb does not "
+                "have "
                 f"(it has: {', '.join(names())})"
             ) from None
         try:
             theta = checkpoint.arrays["policy.theta"].astype(np.float32)
-            side = float(np.exp(checkpoint.arrays["skill_side.log_side"]).item())
+            log_side = float(checkpoint.arrays["skill_side.log_side"].item())
         except KeyError as missing:
             raise CheckpointError(f"checkpoint lacks the array {missing}") from None
         except (TypeError, ValueError):
             raise CheckpointError(
                 "checkpoint's policy.theta or skill_side.log_side is not a numeric array"
             ) from None
+        low, high = _side_bounds(config)
+        if not math.log(low) <= log_side <= math.log(high):
+            raise CheckpointError(
+                f"checkpoint's skill side l = exp({log_side:.4g}) lies outside "
+                f"[{low:g}, {high:g}], where training keeps it"
+            )
+        side = math.exp(log_side)
         sizes = policy_sizes_of(config, env)
         if theta.shape != (core.count_parameters(sizes),):
             raise CheckpointError(

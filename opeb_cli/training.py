@@ -32,11 +32,11 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from backends.protocol import Backend
-from opeb_cli import history
+from opeb_cli import history, run_lock
 from opeb_cli.checkpoint import Checkpoint, save_checkpoint
 from opeb_cli.config import Config
 from opeb_cli.resolve import ConfigError
-from opeb_cli.resume import ResumePlan, prepare_run_dir
+from opeb_cli.resume import ResumePlan, file_fingerprint, prepare_run_dir
 
 CHECKPOINT_NAME = "run.ckpt"
 KEY_METRICS = (
@@ -84,19 +84,87 @@ def default_run_dir(config: Config) -> Path:
 
 
 def latest_checkpoint(root: Path) -> Path:
-    """The most recently written ``run.ckpt`` under ``root``."""
-    found = sorted(root.glob(f"**/{CHECKPOINT_NAME}"), key=lambda path: path.stat().st_mtime)
+    """The ``run.ckpt`` of the latest finished run in ``root``: its run folders (``root/RUN``)
+    and their seeds (``root/RUN/seed-N``), not deeper; a run still training is passed over."""
+    found = [
+        path
+        for pattern in (f"*/{CHECKPOINT_NAME}", f"*/seed-*/{CHECKPOINT_NAME}")
+        for path in root.glob(pattern)
+        if path.is_file() and run_lock.holder(path.parent) is None
+    ]
     if not found:
-        raise RunDirError(f"no {CHECKPOINT_NAME} under {str(root)!r}; pass a checkpoint path")
-    return found[-1]
+        raise RunDirError(
+            f"no finished run (a folder with a {CHECKPOINT_NAME} that is not training) in "
+            f"{str(root)!r}; pass a checkpoint path"
+        )
+    return max(found, key=lambda path: path.stat().st_mtime)
 
 
 def check_run_dir(path: Path) -> None:
-    """Refuse a path that is a file or a folder that already holds something."""
+    """Refuse a path that is a file, a folder that already holds something, or one that cannot
+    be made (under a file, or in a folder without write permission)."""
     if path.exists() and (not path.is_dir() or any(path.iterdir())):
         raise RunDirError(
             f"run folder {str(path)!r} already exists and is not empty; choose another --out"
         )
+    parent = path
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise RunDirError(f"run folder {str(path)!r} cannot be made: {str(parent)!r} is a file")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise RunDirError(
+            f"run folder {str(path)!r} cannot be made: {str(parent)!r} is not writable"
+        )
+
+
+def make_run_dir(path: Path, config: Config) -> run_lock.RunLock:
+    """Create the run folder, take its lock and write ``config.yaml``; leave nothing behind if
+    any of it fails."""
+    check_run_dir(path)
+    made = not path.exists()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise RunDirError(
+            f"run folder {str(path)!r} cannot be made ({error.strerror or error})"
+        ) from None
+    try:
+        lock = run_lock.acquire(path)
+    except run_lock.RunLockError:
+        if made:
+            _remove_run_dir(path)
+        raise
+    try:
+        others = [item.name for item in path.iterdir() if item.name != run_lock.LOCK_NAME]
+        if others:  # another process made it between the check and the lock
+            raise RunDirError(
+                f"run folder {str(path)!r} already exists and is not empty; choose another --out"
+            )
+        (path / "config.yaml").write_text(
+            yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False), "utf-8"
+        )
+    except OSError as error:
+        lock.release()
+        _remove_run_dir(path)
+        raise RunDirError(
+            f"run folder {str(path)!r} cannot be written ({error.strerror or error})"
+        ) from None
+    except RunDirError:
+        lock.release()
+        raise
+    return lock
+
+
+def _remove_run_dir(path: Path) -> None:
+    """Delete a run folder this process made before it held a checkpoint (what it wrote)."""
+    for name in ("config.yaml", "metrics.jsonl", run_lock.LOCK_NAME):
+        (path / name).unlink(missing_ok=True)
+    for folder in (path / history.FOLDER, path):
+        try:
+            folder.rmdir()
+        except OSError:
+            pass
 
 
 def jsonable(value: Any) -> Any:
@@ -304,20 +372,55 @@ def run_training(
     method = config.estimator if config.algo == "opeb" else config.algo
     what = f"{config.env} with {config.backend} ({method}, {budget})"
     if resume is None:
-        check_run_dir(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "config.yaml").write_text(
-            yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False), "utf-8"
-        )
+        lock = make_run_dir(out_dir, config)
         console.print(f"training {what} into {out_dir}", markup=False, highlight=False)
     else:
         if "resume" not in inspect.signature(backend.train).parameters:
             raise ConfigError(f"the {backend.name} backend cannot resume a run yet")
         out_dir = resume.run_dir
-        notes = prepare_run_dir(resume)
+        lock = run_lock.acquire(out_dir)
+        try:
+            notes = _prepare_resume(resume)
+        except BaseException:
+            lock.release()
+            raise
         _say(console, f"resuming {out_dir} at update {resume.updates}: training {what}")
         for note in notes:
             _say(console, f"  {note}")
+    with lock:
+        try:
+            return _train_in(config, backend, out_dir, console, resume)
+        except BaseException:
+            if resume is None and not (out_dir / CHECKPOINT_NAME).exists():
+                _remove_run_dir(out_dir)  # nothing to resume from: leave no half-made folder
+            raise
+
+
+def _prepare_resume(resume: ResumePlan) -> list[str]:
+    """Check, under the lock, that the checkpoint is the one planned; make the folder ready."""
+    if resume.fingerprint is not None and resume.fingerprint != file_fingerprint(
+        resume.checkpoint_path
+    ):
+        raise RunDirError(
+            f"{resume.checkpoint_path} changed while the resume was being planned (another "
+            "training wrote it); run the command again"
+        )
+    try:
+        return prepare_run_dir(resume)
+    except OSError as error:
+        raise RunDirError(
+            f"run folder {str(resume.run_dir)!r} cannot be written ({error.strerror or error})"
+        ) from None
+
+
+def _train_in(
+    config: Config,
+    backend: Backend,
+    out_dir: Path,
+    console: Console,
+    resume: ResumePlan | None,
+) -> Path:
+    """The training itself, in a folder that is ready and locked (see :func:`run_training`)."""
     progress = (
         Progress(
             TextColumn("{task.description}"),

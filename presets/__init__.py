@@ -10,7 +10,7 @@ from __future__ import annotations
 from importlib import resources
 from typing import Any
 
-import yaml
+from environments import safe_yaml
 
 
 class UnknownPresetError(KeyError):
@@ -33,4 +33,4 @@ def load(name: str) -> dict[str, Any]:
     """The raw YAML mapping of preset ``name``."""
     if name not in names():
         raise UnknownPresetError(f"unknown preset {name!r}; choose one of: {', '.join(names())}")
-    return yaml.safe_load(resources.files(__name__).joinpath(f"{name}.yaml").read_text("utf-8"))
+    return safe_yaml.load(resources.files(__name__).joinpath(f"{name}.yaml").read_text("utf-8"))

@@ -24,6 +24,7 @@ import pytest
 from typer.testing import CliRunner
 
 import backends
+import environments
 from backends import core
 from environments import get_environment
 from opeb_cli import evaluation
@@ -38,6 +39,16 @@ def pytest_configure(config: pytest.Config) -> None:
         os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
         os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
         atexit.register(shutil.rmtree, folder, True)
+
+
+@pytest.fixture(autouse=True)
+def nothing_allowed_to_import() -> Any:
+    """Each test starts as a fresh ``opeb`` process would: no environment import path allowed
+    (the CLI allows its --env, and everything with --trust-env) and none built yet."""
+    environments.forget_allowed_code()
+    yield
+    environments.forget_allowed_code()
+    environments._build.cache_clear()
 
 
 @pytest.fixture

@@ -287,7 +287,7 @@ def test_viz_entropies_uses_the_latest_run(
 
 def test_viz_entropies_without_runs_is_one_line(runner, workdir) -> None:
     result = runner.invoke(app, ["viz", "entropies"])
-    assert_one_line_error(result, "no run.ckpt under 'runs'")
+    assert_one_line_error(result, "no finished run", "in 'runs'")
 
 
 def test_presets_list_shows_every_preset(runner) -> None:

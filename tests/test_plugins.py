@@ -51,6 +51,7 @@ def test_options_reach_the_factory_as_typed_keywords(plugin) -> None:
 
 
 def test_an_import_path_needs_no_entry_point(plugin) -> None:
+    environments.allow_all_code()  # as --trust-env does; test_hostile_inputs checks the refusal
     assert get_environment("opeb_toy_plugin:make_line?n=2").n_steps == 2
     with pytest.raises(EnvironmentSpecError, match="has no 'nothing'"):
         get_environment("opeb_toy_plugin:nothing")
