@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from importlib import metadata
 
+from environments import plugins
 from environments.base import Environment, NoiseSpec, NonFiniteActionError
 from environments.four_rooms import FOUR_ROOMS
 from environments.four_rooms_pick_place import FOUR_ROOMS_PICK_PLACE
@@ -73,7 +74,11 @@ def get_environment(name: str) -> Environment:
     """
     if name in _REGISTRY:
         return _REGISTRY[name]
-    return _build(str(parse_spec(name)))
+    spec = parse_spec(name)
+    module = plugins.module_to_import(spec.base)
+    if module is not None:  # checked on every call: a built spec is cached, its permission not
+        plugins.check_code_allowed(spec.base, module)
+    return _build(str(spec))
 
 
 def canonical(name: str) -> str:

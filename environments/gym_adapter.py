@@ -41,7 +41,7 @@ import numpy as np
 from array_api_compat import array_namespace, device
 
 from environments.base import Environment, NoiseSpec, NonFiniteActionError
-from environments.plugins import GYM_PREFIX, EnvironmentSpecError, Spec, check_code_allowed
+from environments.plugins import GYM_PREFIX, EnvironmentSpecError, Spec
 
 DEFAULTS = {"n": 5, "skill_dim": 2, "seed": 0, "envs": 256}
 NOISE_DEFAULT = 0.0
@@ -154,10 +154,8 @@ class GymRollout:
 
 def make_gym_environment(spec: Spec) -> Environment:
     """The :class:`Environment` of ``gym:ENV_ID?options`` (see the module docstring)."""
-    env_id = spec.base.removeprefix(GYM_PREFIX)
-    if ":" in env_id:  # gymnasium.make("module:Env") imports the module first
-        check_code_allowed(spec.base, env_id.partition(":")[0])
     gymnasium = _gymnasium()
+    env_id = spec.base.removeprefix(GYM_PREFIX)
     settings = {key: spec.options.get(key, value) for key, value in DEFAULTS.items()}
     for key, value in settings.items():
         low = 0 if key == "seed" else 1

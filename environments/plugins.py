@@ -79,6 +79,17 @@ def forget_allowed_code() -> None:
     _allowed_bases, _allow_everything = set(), False
 
 
+def module_to_import(base: str) -> str | None:
+    """The module that building ``base`` imports on its own say, or ``None``: an import path's
+    module, a Gymnasium id's module part (``gym:module:Env``); not an installed entry point."""
+    if base.startswith(GYM_PREFIX):
+        env_id = base.removeprefix(GYM_PREFIX)
+        return env_id.partition(":")[0] if ":" in env_id else None
+    if not is_import_path(base) or any(source.name == base for source in plugin_sources()):
+        return None
+    return base.partition(":")[0]
+
+
 def check_code_allowed(base: str, module: str) -> None:
     """Raise :class:`UntrustedEnvironmentError` unless importing ``module`` for ``base`` is
     allowed; called before anything is imported."""
@@ -169,10 +180,8 @@ def build_plugin(spec: Spec) -> Environment | None:
     target = next((s.target for s in plugin_sources() if s.name == spec.base), None)
     if target is None and not is_import_path(spec.base):
         return None
-    module_name, _, attribute = (target or spec.base).partition(":")
-    if target is None:
-        check_code_allowed(spec.base, module_name)
     target = target or spec.base
+    module_name, _, attribute = target.partition(":")
     try:
         obj: Any = importlib.import_module(module_name)
         for part in attribute.split("."):

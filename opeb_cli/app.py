@@ -77,6 +77,7 @@ class _Group(TyperGroup):
     """The root command group: turns the user's mistakes into one line and exit code 2."""
 
     def invoke(self, ctx: Any) -> Any:
+        environments.forget_allowed_code()  # each command allows only its own --env
         try:
             return super().invoke(ctx)
         except USER_ERRORS as error:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 from pydantic import ValidationError
 
@@ -34,6 +35,7 @@ from opeb_cli import history
 from opeb_cli.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
 from opeb_cli.config import Config
 from opeb_cli.resolve import ConfigError, deep_merge, describe_validation_error, parse_sets
+from opeb_cli.skillset import checked_side
 
 RESUMABLE = ("budget", "logging", "backend")
 CHECKPOINT_NAME = "run.ckpt"
@@ -108,6 +110,12 @@ def plan_resume(
             f"{where} is a checkpoint of environment {reprlib.repr(old.env)}, which cannot be "
             f"built here: {error}"
         ) from None
+    if "skill_side.log_side" in checkpoint.arrays:
+        try:
+            log_side = float(np.asarray(checkpoint.arrays["skill_side.log_side"]).item())
+        except (TypeError, ValueError):
+            raise CheckpointError(f"{where}: its skill_side.log_side is not a number") from None
+        checked_side(old, log_side)
     if checkpoint.meta.get("env", old.env) != old.env:
         raise CheckpointError(
             f"{where} is inconsistent: its env is {checkpoint.meta.get('env')!r}, "

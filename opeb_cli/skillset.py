@@ -62,13 +62,20 @@ def mlp_to_arrays(layers: list[tuple[Any, Any]], prefix: str) -> dict[str, np.nd
 SIDE_SLACK = 1.001  # float32 rounding of log l at a bound
 
 
-def _side_bounds(config: Config) -> tuple[float, float]:
-    """Where a checkpoint's skill side can lie: the outer actor's clip for OPEB (or its fixed
-    initial side), a baseline's own fixed cube (the goal cube of GCRL) otherwise."""
+def checked_side(config: Config, log_side: float) -> float:
+    """``l = exp(log_side)`` of a checkpoint, if it lies where training keeps it: within the
+    outer actor's clip for OPEB, or a baseline's own fixed cube (GCRL's goal cube); else a
+    :class:`CheckpointError` (a huge ``log l`` would make every skill and action non-finite)."""
     sides = [config.skill_side.minimum, config.skill_side.maximum, config.skill_side.initial]
     if config.algo != "opeb":
         sides += [config.gcrl.goal_side, 1.0, 2.0]
-    return min(sides) / SIDE_SLACK, max(sides) * SIDE_SLACK
+    low, high = min(sides) / SIDE_SLACK, max(sides) * SIDE_SLACK
+    if not math.log(low) <= log_side <= math.log(high):  # False for NaN too
+        raise CheckpointError(
+            f"checkpoint's skill side l = exp({log_side:.4g}) lies outside [{low:g}, {high:g}], "
+            "where training keeps it"
+        )
+    return math.exp(log_side)
 
 
 @dataclass
@@ -103,13 +110,7 @@ class Skillset:
             raise CheckpointError(
                 "checkpoint's policy.theta or skill_side.log_side is not a numeric array"
             ) from None
-        low, high = _side_bounds(config)
-        if not math.log(low) <= log_side <= math.log(high):
-            raise CheckpointError(
-                f"checkpoint's skill side l = exp({log_side:.4g}) lies outside "
-                f"[{low:g}, {high:g}], where training keeps it"
-            )
-        side = math.exp(log_side)
+        side = checked_side(config, log_side)
         sizes = policy_sizes_of(config, env)
         if theta.shape != (core.count_parameters(sizes),):
             raise CheckpointError(
