@@ -108,6 +108,14 @@ def train(
         typer.Option("--set", metavar="KEY.PATH=VALUE", help="Override one key (repeatable)."),
     ] = None,
     seed: Annotated[int | None, typer.Option(help="Training seed.")] = None,
+    seeds: Annotated[
+        str | None,
+        typer.Option(
+            metavar="LIST",
+            help="Train several seeds, each into RUN/seed-N: 0-9, 0,3,7 or 0-2,5 (one process "
+            "per seed, one per CPU core at a time).",
+        ),
+    ] = None,
     out: Annotated[
         Path | None, typer.Option(help="Run folder; default: runs/<env>-<estimator>-<time>.")
     ] = None,
@@ -156,8 +164,19 @@ def train(
 
     Several processes (hosts, GPUs) train one run with --coordinator, --num-processes and
     --process-id, or under torchrun; process 0 writes the run folder (opeb devices).
+
+    --seeds trains every seed into --out/seed-N; --resume on such a folder resumes every seed.
     """
     flags = (coordinator, num_processes, process_id)
+    from opeb_cli import seeds as multi_seed
+
+    if seeds is not None or (resume is not None and multi_seed.is_multi_seed(resume)):
+        multi_seed.refuse_combinations(seeds=seeds, seed=seed, resume=resume, flags=flags)
+        options = dict(env=env, backend=backend, algo=algo, preset=preset,
+                       config_file=config_file, sets=sets or [], out=out, console=Console())
+        if resume is not None:
+            return multi_seed.resume_seeds(resume, **options)
+        return multi_seed.train_seeds(seeds, **options)
     if resume is not None:
         from opeb_cli.resume import plan_resume
 
