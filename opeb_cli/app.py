@@ -239,8 +239,16 @@ def evaluate(
         typer.Option(help="jax or torch: fits the posterior; default: the one that trained."),
     ] = None,
 ) -> None:
-    """Measure I^V(Z; S_n) in nats with a fresh posterior (docs/evaluation.md); writes eval.json."""
-    from opeb_cli import evaluation
+    """Measure I^V(Z; S_n) in nats with a fresh posterior (docs/evaluation.md); writes eval.json.
+
+    On a folder of seeds (opeb train --seeds) evaluates every seed, then the statistics over them.
+    """
+    from opeb_cli import evaluation, seed_eval, seeds
+
+    if seeds.is_multi_seed(checkpoint):
+        options = dict(samples=samples, seed=seed, as_json=as_json, dump=dump, backend=backend)
+        seed_eval.evaluate_seeds(checkpoint, **options)
+        return
 
     ckpt, skillset, path = _open_skillset(checkpoint)
     backend = backend or ckpt.meta.get("backend") or "jax"

@@ -152,7 +152,7 @@ def describe(summary: dict[str, Any]) -> list[tuple[str, str]]:
     percent = f"{summary['confidence']:.0%}"
     return [
         ("seeds", str(summary["seeds"])),
-        ("mean ± std over seeds (nats)", f"{summary['mean']:.3f} ± {plus}"),
+        ("mean ± sample std over seeds (nats)", f"{summary['mean']:.3f} ± {plus}"),
         ("worst seed (nats)", f"{summary['worst']:.3f}"),
         ("IQM (nats)", f"{summary['iqm']:.3f}"),
         (f"{percent} CI of the mean (bootstrap)", interval(summary["ci_mean"])),

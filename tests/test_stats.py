@@ -89,7 +89,7 @@ def test_summarize_gives_every_statistic_and_none_for_one_seed() -> None:
     assert summary["ci_mean"][0] < 6.0 < summary["ci_mean"][1]
     single = stats.summarize([[5.0]])
     assert single["std"] is None and single["ci_mean"] is None and single["iqm"] == 5.0
-    assert ("mean ± std over seeds (nats)", "5.000 ± n/a") in stats.describe(single)
+    assert ("mean ± sample std over seeds (nats)", "5.000 ± n/a") in stats.describe(single)
 
 
 def test_bad_scores_are_refused() -> None:
