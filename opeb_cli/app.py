@@ -380,8 +380,10 @@ def report(
 ) -> None:
     """Train (or gather) seeds x algorithms x environments; write Table 1 and a nats plot.
 
-    Writes table.md, results.json and nats-vs-interactions.png into --out; a run folder
-    --out/runs/ENV/ALGO/seed-N that holds a run.ckpt is gathered, not trained again.
+    Writes table.md, results.json, statistics.json and nats-vs-interactions.png into --out; a
+    run folder --out/runs/ENV/ALGO/seed-N that holds a run.ckpt is gathered, not trained again.
+
+    Runs are grouped by env, algo and config without the seed; a copied run is counted once.
     """
     from opeb_cli import report as reporting
 
@@ -401,12 +403,13 @@ def report(
         folders.append(folder)
     for folder in gather or []:
         folders += [path for path in reporting.find_runs(folder) if path not in folders]
+    folders = reporting.unique_runs(folders, Console(stderr=True))
     if not folders:
         raise RunDirError("nothing to report: no runs to train and none found under --from")
     results = [reporting.load_result(folder, samples, console) for folder in folders]
-    table, data, figure = reporting.write_report(results, out)
+    table, *written = reporting.write_report(results, out)
     typer.echo(table.read_text("utf-8"))
-    for path in (table, data, figure):
+    for path in (table, *written):
         console.print(f"wrote {path}", markup=False, highlight=False, soft_wrap=True)
 
 

@@ -7,15 +7,25 @@ environment's preset, ``--algo``, ``--seed``, the report's budget for that algor
 ``eval.json`` of at least ``--samples`` skills is then scored by the evaluation protocol
 (:mod:`opeb_cli.evaluation`, evaluation seed 0). Run folders from elsewhere join with ``--from``.
 
-Outputs in ``<out>``: ``table.md`` (mean and standard deviation of nats over seeds, with the skills
-executed and primitive steps beside each entry, and the interactions each algorithm needed to
-reach the highest level every seed of both reached), ``results.json`` (every run's numbers) and
-``nats-vs-interactions.png`` (quick-evaluation nats during training and the final evaluation,
+Runs are grouped by environment, algorithm and resolved config with the seed removed: runs of
+one environment and algorithm whose configs differ otherwise (another budget, say) are separate
+groups, shown as "config 1", "config 2", ... with the keys that differ. A run is counted once:
+run folders whose checkpoints hold the same arrays (a copied folder, under any name) are
+fingerprinted by those arrays (:func:`fingerprint`), and all but the first are skipped with a
+warning.
+
+Outputs in ``<out>``: ``table.md`` (mean and sample standard deviation of nats over seeds, with
+the skills executed and primitive steps beside each entry, the interactions each algorithm needed
+to reach the highest level every seed of both reached, and a table of the statistics over seeds
+of :mod:`opeb_cli.stats`: mean ± std, the worst seed, the IQM and 95% stratified-bootstrap
+intervals), ``results.json`` (every run's numbers), ``statistics.json`` (each group's statistics)
+and ``nats-vs-interactions.png`` (quick-evaluation nats during training and the final evaluation,
 against skills executed on a log scale, mean and standard deviation over seeds per algorithm).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
@@ -25,9 +35,11 @@ from typing import Any
 import numpy as np
 from rich.console import Console
 
+from opeb_cli import stats
 from opeb_cli.checkpoint import load_checkpoint
 from opeb_cli.config import Config
 from opeb_cli.resolve import ConfigError
+from opeb_cli.resume import changed_keys
 
 ALGO_ORDER = ("opeb", "eb", "vic", "gcrl")
 ALGO_TITLES = {"opeb": "OPEB", "eb": "EB", "vic": "VIC", "gcrl": "GCRL"}
@@ -54,6 +66,7 @@ class RunResult:
     primitive_steps: int
     train_seconds: float
     curve: list[tuple[int, float]] = field(default_factory=list)  # (skills executed, quick nats)
+    config: dict[str, Any] = field(default_factory=dict)  # the resolved config, seed included
 
 
 def parse_updates(items: Iterable[str]) -> dict[str, int]:
@@ -189,21 +202,73 @@ def load_result(run_dir: Path, samples: int, console: Console) -> RunResult:
         primitive_steps=int(counters.get("primitive_steps", 0)),
         train_seconds=float(counters.get("train_seconds", 0.0)),
         curve=read_curve(run_dir),
+        config=dict(config),
     )
 
 
-def group(results: list[RunResult]) -> dict[tuple[str, str], list[RunResult]]:
-    """Results by ``(env, algo)``, each list sorted by seed."""
-    groups: dict[tuple[str, str], list[RunResult]] = {}
+def config_id(config: dict[str, Any]) -> str:
+    """A short hash of a resolved config with its seed removed: equal for the seeds of one run."""
+    rest = {key: value for key, value in config.items() if key != "seed"}
+    return hashlib.sha256(json.dumps(rest, sort_keys=True).encode("utf-8")).hexdigest()[:12]
+
+
+def group(results: list[RunResult]) -> dict[tuple[str, str], list[list[RunResult]]]:
+    """Results by ``(env, algo)``, then by config without the seed (in order of first
+    appearance): one list of runs, sorted by seed, per config."""
+    groups: dict[tuple[str, str], dict[str, list[RunResult]]] = {}
     for result in results:
-        groups.setdefault((result.env, result.algo), []).append(result)
-    return {key: sorted(runs, key=lambda r: r.seed) for key, runs in groups.items()}
+        configs = groups.setdefault((result.env, result.algo), {})
+        configs.setdefault(config_id(result.config), []).append(result)
+    return {
+        key: [sorted(runs, key=lambda r: r.seed) for runs in configs.values()]
+        for key, configs in groups.items()
+    }
 
 
-def mean_std(values: list[float]) -> tuple[float, float]:
-    """Mean and (population, as over the paper's seeds) standard deviation."""
-    array = np.asarray(values, dtype=float)
-    return float(array.mean()), float(array.std())
+def mean_std(values: list[float]) -> tuple[float, float | None]:
+    """Mean and sample standard deviation (ddof=1; ``None`` for one seed), as :mod:`stats`."""
+    return stats.mean([values]), stats.std(values)
+
+
+def _plus(std: float | None) -> str:
+    return "n/a" if std is None else f"{std:.2f}"
+
+
+def fingerprint(run_dir: Path) -> str:
+    """A hash of every array of the run's checkpoint (names, dtypes, shapes and values)."""
+    digest = hashlib.sha256()
+    arrays = load_checkpoint(run_dir).arrays
+    for name in sorted(arrays):
+        array = np.ascontiguousarray(arrays[name])
+        digest.update(f"{name}|{array.dtype.str}|{array.shape}|".encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
+def unique_runs(folders: list[Path], warnings: Console) -> list[Path]:
+    """``folders`` without repeats: the same folder twice is dropped silently, a folder whose
+    checkpoint holds the same arrays as an earlier one's (a copy) with a warning."""
+    kept: list[Path] = []
+    seen_paths: set[Path] = set()
+    seen: dict[str, Path] = {}
+    for folder in folders:
+        resolved = folder.resolve()
+        if resolved in seen_paths:
+            continue
+        seen_paths.add(resolved)
+        key = fingerprint(folder)
+        if key in seen:
+            warnings.print(
+                f"warning: {folder} holds the same checkpoint as {seen[key]} (a copy?); "
+                "counted once",
+                markup=False,
+                highlight=False,
+                soft_wrap=True,
+            )
+            continue
+        seen[key] = folder
+        kept.append(folder)
+    return kept
 
 
 def skills_to_reach(runs: list[RunResult], level: float) -> float | None:
@@ -234,6 +299,23 @@ def _count(value: float) -> str:
     return f"{value:.0f}"
 
 
+Groups = dict[tuple[str, str], list[list[RunResult]]]
+
+
+def _rows(groups: Groups, env: str) -> list[dict[str, list[RunResult]]]:
+    """The table rows of ``env``: row ``i`` holds each algorithm's ``i``-th config's runs."""
+    count = max((len(variants) for (e, _), variants in groups.items() if e == env), default=0)
+    return [
+        {algo: variants[i] for (e, algo), variants in groups.items() if e == env
+         and i < len(variants)}
+        for i in range(count)
+    ]  # fmt: skip
+
+
+def _label(env: str, index: int, rows: int) -> str:
+    return f"`{env}`" if rows == 1 else f"`{env}` (config {index + 1})"
+
+
 def table_markdown(results: list[RunResult]) -> str:
     """The paper's Table 1 over ``results``, interactions beside each entry, and the ratios."""
     groups = group(results)
@@ -242,54 +324,137 @@ def table_markdown(results: list[RunResult]) -> str:
     header = "| task | " + " | ".join(ALGO_TITLES[algo] for algo in algos) + " |"
     lines = [header, "| --- |" + " --- |" * len(algos)]
     for env in envs:
-        cells = []
-        for algo in algos:
-            runs = groups.get((env, algo))
-            if not runs:
-                cells.append("")
-                continue
-            mean, std = mean_std([run.nats for run in runs])
-            skills = np.mean([run.skills_executed for run in runs])
-            steps = np.mean([run.primitive_steps for run in runs])
-            cells.append(
-                f"{mean:.2f} ± {std:.2f} ({_count(skills)} skills, {_count(steps)} steps, "
-                f"{len(runs)} seeds)"
-            )
-        lines.append(f"| `{env}` | " + " | ".join(cells) + " |")
+        rows = _rows(groups, env)
+        for index, row in enumerate(rows):
+            cells = []
+            for algo in algos:
+                runs = row.get(algo)
+                if not runs:
+                    cells.append("")
+                    continue
+                mean, std = mean_std([run.nats for run in runs])
+                skills = np.mean([run.skills_executed for run in runs])
+                steps = np.mean([run.primitive_steps for run in runs])
+                cells.append(
+                    f"{mean:.2f} ± {_plus(std)} ({_count(skills)} skills, {_count(steps)} steps, "
+                    f"{len(runs)} seeds)"
+                )
+            lines.append(f"| {_label(env, index, len(rows))} | " + " | ".join(cells) + " |")
     lines += ["", *_ratio_lines(groups, envs)]
+    configs = _config_lines(groups, envs)
+    lines += ["", *configs] if configs else []
     lines += [
         "",
         "Nats: `opeb eval`'s protocol (evaluation seed 0) on each seed's final skillset, mean ± "
-        "standard deviation over seeds; skills and primitive steps: the environment interactions "
-        "of training, mean over seeds.",
+        "sample standard deviation (ddof=1) over seeds; skills and primitive steps: the "
+        "environment interactions of training, mean over seeds.",
+        "",
+        *statistics_markdown(results),
     ]
     return "\n".join(lines).rstrip() + "\n"
 
 
-def _ratio_lines(groups: dict[tuple[str, str], list[RunResult]], envs: list[str]) -> list[str]:
+def _config_lines(groups: Groups, envs: list[str]) -> list[str]:
+    """What each later config of an environment and algorithm changes from its first."""
     lines = []
     for env in envs:
-        opeb = groups.get((env, "opeb"))
-        if not opeb:
-            continue
-        opeb_skills = float(np.mean([run.skills_executed for run in opeb]))
-        for algo in ALGO_ORDER[1:]:
-            other = groups.get((env, algo))
-            if not other:
-                continue
-            other_skills = float(np.mean([run.skills_executed for run in other]))
-            level = min(best_nats(run) for run in [*opeb, *other])
-            mine, theirs = skills_to_reach(opeb, level), skills_to_reach(other, level)
-            text = (
-                f"- `{env}`, {ALGO_TITLES[algo]} / OPEB skills executed in training: "
-                f"{_count(other_skills)} / {_count(opeb_skills)} = {other_skills / opeb_skills:.3g}"
-            )
-            if mine is not None and theirs is not None:
-                text += (
-                    f"; to first reach {level:.2f} nats (reached by every seed of both): "
-                    f"{_count(theirs)} / {_count(mine)} = {theirs / mine:.3g}"
+        for algo in ALGO_ORDER:
+            variants = groups.get((env, algo), [])
+            for index, runs in enumerate(variants[1:], start=1):
+                base, other = (
+                    {k: v for k, v in found[0].config.items() if k != "seed"}
+                    for found in (variants[0], runs)
                 )
-            lines.append(text + ".")
+                changes = "; ".join(
+                    f"{key} {before!r} -> {after!r}"
+                    for key, before, after in changed_keys(base, other)
+                )
+                lines.append(
+                    f"- `{env}` (config {index + 1}), {ALGO_TITLES[algo]}: differs from config 1 "
+                    f"in {changes or 'nothing but key order'}."
+                )
+    return lines
+
+
+def group_statistics(results: list[RunResult]) -> list[dict[str, Any]]:
+    """Each group's (environment, algorithm, config) statistics over seeds, as JSON values."""
+    rows = []
+    for (env, algo), variants in group(results).items():
+        for index, runs in enumerate(variants):
+            summary = stats.summarize([[run.nats for run in runs]])
+            worst = min(runs, key=lambda run: run.nats)
+            rows.append({
+                "env": env,
+                "algo": algo,
+                "config": index + 1,
+                "config_id": config_id(runs[0].config),
+                "training_seeds": [run.seed for run in runs],
+                "nats": [run.nats for run in runs],
+                "run_dirs": [run.run_dir for run in runs],
+                **summary,
+                "worst_seed": worst.seed,
+            })  # fmt: skip
+    return rows
+
+
+def statistics_markdown(results: list[RunResult]) -> list[str]:
+    """The statistics over seeds of every group, as a markdown table and a note."""
+
+    def interval(value: list[float] | None) -> str:
+        return "n/a" if value is None else f"[{value[0]:.2f}, {value[1]:.2f}]"
+
+    rows = group_statistics(results)
+    counts = {(row["env"], row["algo"]) for row in rows if row["config"] > 1}
+    many = {row["env"] for row in rows if (row["env"], row["algo"]) in counts}
+    lines = [
+        "| task | algorithm | seeds | mean ± std | worst (seed) | IQM | 95% CI of the mean | "
+        "95% CI of the IQM |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for row in rows:
+        label = _label(row["env"], row["config"] - 1, 2 if row["env"] in many else 1)
+        lines.append(
+            f"| {label} | {ALGO_TITLES[row['algo']]} | {row['seeds']} | "
+            f"{row['mean']:.2f} ± {_plus(row['std'])} | {row['worst']:.2f} ({row['worst_seed']}) "
+            f"| {row['iqm']:.2f} | {interval(row['ci_mean'])} | {interval(row['ci_iqm'])} |"
+        )
+    lines += [
+        "",
+        "Statistics over training seeds (`opeb_cli/stats.py`): std is the sample standard "
+        "deviation (ddof=1); IQM the interquartile mean (25% trimmed mean); the intervals are "
+        f"percentile intervals of {stats.REPS:,} bootstrap resamples of the seeds (seeded, "
+        "deterministic).",
+    ]
+    return lines
+
+
+def _ratio_lines(groups: Groups, envs: list[str]) -> list[str]:
+    lines = []
+    for env in envs:
+        rows = _rows(groups, env)
+        for index, row in enumerate(rows):
+            opeb = row.get("opeb")
+            if not opeb:
+                continue
+            opeb_skills = float(np.mean([run.skills_executed for run in opeb]))
+            for algo in ALGO_ORDER[1:]:
+                other = row.get(algo)
+                if not other:
+                    continue
+                other_skills = float(np.mean([run.skills_executed for run in other]))
+                level = min(best_nats(run) for run in [*opeb, *other])
+                mine, theirs = skills_to_reach(opeb, level), skills_to_reach(other, level)
+                text = (
+                    f"- {_label(env, index, len(rows))}, {ALGO_TITLES[algo]} / OPEB skills "
+                    f"executed in training: {_count(other_skills)} / {_count(opeb_skills)} = "
+                    f"{other_skills / opeb_skills:.3g}"
+                )
+                if mine is not None and theirs is not None:
+                    text += (
+                        f"; to first reach {level:.2f} nats (reached by every seed of both): "
+                        f"{_count(theirs)} / {_count(mine)} = {theirs / mine:.3g}"
+                    )
+                lines.append(text + ".")
     return lines
 
 
@@ -306,35 +471,10 @@ def draw_curves(results: list[RunResult], out_path: Path) -> Path:
     colours = {"opeb": "tab:blue", "eb": "tab:red", "vic": "tab:green", "gcrl": "tab:orange"}
     for ax, env in zip(axes, envs):
         for algo in ALGO_ORDER:
-            runs = groups.get((env, algo))
-            if not runs:
-                continue
-            colour = colours[algo]
-            length = min(len(run.curve) for run in runs)
-            if length:
-                skills = np.mean([[p[0] for p in run.curve[:length]] for run in runs], axis=0)
-                nats = np.asarray([[p[1] for p in run.curve[:length]] for run in runs])
-                ax.plot(skills, nats.mean(axis=0), color=colour, marker=".", label=None)
-                ax.fill_between(
-                    skills,
-                    nats.mean(0) - nats.std(0),
-                    nats.mean(0) + nats.std(0),
-                    color=colour,
-                    alpha=0.2,
-                    lw=0,
-                )
-            mean, std = mean_std([run.nats for run in runs])
-            ax.errorbar(
-                np.mean([run.skills_executed for run in runs]),
-                mean,
-                yerr=std,
-                color=colour,
-                marker="*",
-                markersize=12,
-                capsize=4,
-                ls="none",
-                label=f"{ALGO_TITLES[algo]} (final: {mean:.2f} ± {std:.2f})",
-            )
+            variants = groups.get((env, algo), [])
+            for index, runs in enumerate(variants):
+                name = ALGO_TITLES[algo] + (f" (config {index + 1})" if len(variants) > 1 else "")
+                _draw_group(ax, runs, colours[algo], ["-", "--", ":", "-."][index % 4], name)
         ax.set_xscale("log")
         ax.set_xlabel("environment interactions (skills executed)")
         ax.set_ylabel("I^V(Z; S_n) (nats)")
@@ -346,17 +486,44 @@ def draw_curves(results: list[RunResult], out_path: Path) -> Path:
     return out_path
 
 
+def _draw_group(ax: Any, runs: list[RunResult], colour: str, style: str, name: str) -> None:
+    """One group's mean curve with its band (± sample std) and its final evaluation."""
+    length = min(len(run.curve) for run in runs)
+    if length:
+        skills = np.mean([[p[0] for p in run.curve[:length]] for run in runs], axis=0)
+        nats = np.asarray([[p[1] for p in run.curve[:length]] for run in runs])
+        band = nats.std(0, ddof=1) if len(runs) > 1 else np.zeros(length)
+        ax.plot(skills, nats.mean(axis=0), color=colour, ls=style, marker=".", label=None)
+        ax.fill_between(
+            skills, nats.mean(0) - band, nats.mean(0) + band, color=colour, alpha=0.2, lw=0
+        )
+    mean, std = mean_std([run.nats for run in runs])
+    ax.errorbar(
+        np.mean([run.skills_executed for run in runs]),
+        mean,
+        yerr=0.0 if std is None else std,
+        color=colour,
+        marker="*",
+        markersize=12,
+        capsize=4,
+        ls="none",
+        label=f"{name} (final: {mean:.2f} ± {_plus(std)})",
+    )
+
+
 def find_runs(folder: Path) -> list[Path]:
     """Every run folder (one holding a ``run.ckpt``) under ``folder``, sorted."""
     return sorted(path.parent for path in folder.glob("**/run.ckpt"))
 
 
-def write_report(results: list[RunResult], out: Path) -> tuple[Path, Path, Path]:
-    """``table.md``, ``results.json`` and ``nats-vs-interactions.png`` in ``out``."""
+def write_report(results: list[RunResult], out: Path) -> tuple[Path, ...]:
+    """``table.md``, ``results.json``, ``statistics.json`` and ``nats-vs-interactions.png``."""
     out.mkdir(parents=True, exist_ok=True)
     table = out / "table.md"
     table.write_text(table_markdown(results), "utf-8")
     data = out / "results.json"
     rows = [{**asdict(r), "curve": [list(point) for point in r.curve]} for r in results]
     data.write_text(json.dumps(rows, indent=2) + "\n", "utf-8")
-    return table, data, draw_curves(results, out / "nats-vs-interactions.png")
+    statistics = out / "statistics.json"
+    statistics.write_text(json.dumps(group_statistics(results), indent=2) + "\n", "utf-8")
+    return table, data, statistics, draw_curves(results, out / "nats-vs-interactions.png")

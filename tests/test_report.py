@@ -33,8 +33,10 @@ def test_table_holds_mean_and_std_over_seeds_with_interactions() -> None:
     assert header == "| task | OPEB | EB |"
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     assert cells[0] == "`four-rooms`"
-    assert cells[1].startswith(f"{opeb_nats.mean():.2f} ± {opeb_nats.std():.2f} (1k skills, 5k")
-    assert cells[2].startswith(f"{eb_nats.mean():.2f} ± {eb_nats.std():.2f} (2M skills, 10M")
+    # the sample standard deviation over seeds (ddof=1), as in opeb_cli.stats
+    opeb_std, eb_std = opeb_nats.std(ddof=1), eb_nats.std(ddof=1)
+    assert cells[1].startswith(f"{opeb_nats.mean():.2f} ± {opeb_std:.2f} (1k skills, 5k")
+    assert cells[2].startswith(f"{eb_nats.mean():.2f} ± {eb_std:.2f} (2M skills, 10M")
     assert "EB / OPEB skills executed in training: 2M / 1k = 2e+03" in table
 
 
@@ -58,13 +60,17 @@ def test_update_budgets_parse_and_refuse_bad_input() -> None:
             report.parse_updates([bad])
 
 
-def fake_run(folder: Path, algo: str, seed: int, nats: float, skills: int) -> None:
-    config = Config.model_validate({"algo": algo, "seed": seed})
+def fake_run(
+    folder: Path, algo: str, seed: int, nats: float, skills: int, **keys: object
+) -> None:
+    config = Config.model_validate({"algo": algo, "seed": seed, **keys})
     counters = {"updates": 4, "skills_executed": skills, "primitive_steps": 5 * skills,
                 "train_seconds": 2.0}  # fmt: skip
     meta = {"config": config.model_dump(mode="json"), "env": config.env, "backend": "jax",
             "algo": algo, "estimator": config.estimator, "counters": counters}  # fmt: skip
-    save_checkpoint(folder / "run.ckpt", Checkpoint(meta, {"policy.theta": np.zeros(3)}))
+    # each run its own parameters (the same for the same seed, skills and nats)
+    theta = np.random.default_rng([seed, skills, round(abs(nats) * 1000)]).normal(size=3)
+    save_checkpoint(folder / "run.ckpt", Checkpoint(meta, {"policy.theta": theta}))
     (folder / "eval.json").write_text(json.dumps({"nats": nats, "stderr": 0.02, "samples": 500}))
     lines = [{"updates": 2, "skills_executed": skills // 2, "quick_nats": nats / 2},
              {"updates": 4, "skills_executed": skills}]  # fmt: skip
@@ -81,7 +87,7 @@ def test_report_gathers_run_folders_and_writes_table_data_and_plot(runner, tmp_p
                                  "--out", str(out)])  # fmt: skip
     assert result.exit_code == 0, result.output
     table = (out / "table.md").read_text()
-    assert "| `four-rooms` | 6.00 ± 0.50 (1k skills, 5k steps, 2 seeds) | 1.00 ± 0.50 (40k" in table
+    assert "| `four-rooms` | 6.00 ± 0.71 (1k skills, 5k steps, 2 seeds) | 1.00 ± 0.71 (40k" in table
     data = json.loads((out / "results.json").read_text())
     assert sorted((row["algo"], row["seed"]) for row in data) == [
         ("opeb", 0),
@@ -104,3 +110,66 @@ def test_report_bad_input_is_one_line(runner, tmp_path) -> None:
         result = runner.invoke(app, args)
         assert result.exit_code == 2, (args, result.output)
         assert result.output.startswith("error: ") and result.output.count("\n") == 1
+
+
+def test_report_counts_a_copied_run_once_and_warns(runner, tmp_path) -> None:
+    import shutil
+
+    found = tmp_path / "found"
+    for seed, nats in enumerate((5.0, 6.0, 7.0)):
+        fake_run(found / f"opeb-{seed}", "opeb", seed, nats, 1000)
+    shutil.copytree(found / "opeb-1", found / "zz-copy-of-1")  # the same checkpoint, renamed
+    out = tmp_path / "report"
+    result = runner.invoke(app, ["report", "--from", str(found), "--samples", "500",
+                                 "--out", str(out)])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert f"warning: {found / 'zz-copy-of-1'} holds the same checkpoint as {found / 'opeb-1'}" in (
+        result.stderr
+    )
+    data = json.loads((out / "results.json").read_text())
+    assert sorted(row["run_dir"] for row in data) == [str(found / f"opeb-{s}") for s in range(3)]
+    assert "| `four-rooms` | 6.00 ± 1.00 (1k skills, 5k steps, 3 seeds) |" in (
+        out / "table.md"
+    ).read_text()
+
+
+def test_fingerprint_follows_the_arrays_not_the_folder(tmp_path) -> None:
+    fake_run(tmp_path / "a", "opeb", 0, 5.0, 1000)
+    fake_run(tmp_path / "b", "opeb", 0, 5.0, 1000)  # same arrays, written separately
+    fake_run(tmp_path / "c", "opeb", 1, 5.0, 1000)
+    prints = [report.fingerprint(tmp_path / name) for name in "abc"]
+    assert prints[0] == prints[1] != prints[2]
+
+
+def test_report_groups_by_config_without_the_seed_and_prints_the_statistics(
+    runner, tmp_path
+) -> None:
+    found = tmp_path / "found"
+    for seed, nats in enumerate((5.0, 6.0, 7.0, 8.0)):
+        fake_run(found / f"short-{seed}", "opeb", seed, nats, 1000)
+    for seed, nats in enumerate((1.0, 2.0)):
+        fake_run(found / f"long-{seed}", "opeb", seed, nats, 1000, budget={"updates": 7})
+    out = tmp_path / "report"
+    result = runner.invoke(app, ["report", "--from", str(found), "--samples", "500",
+                                 "--out", str(out)])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    table = (out / "table.md").read_text()
+    # sorted folders: long-* come first, so the budget of 7 updates is config 1
+    assert "| `four-rooms` (config 1) | 1.50 ± 0.71 (1k skills, 5k steps, 2 seeds) |" in table
+    assert "| `four-rooms` (config 2) | 6.50 ± 1.29 (1k skills, 5k steps, 4 seeds) |" in table
+    assert "- `four-rooms` (config 2), OPEB: differs from config 1 in budget.updates 7 -> " in table
+    statistics = json.loads((out / "statistics.json").read_text())
+    assert [(row["config"], row["training_seeds"]) for row in statistics] == [
+        (1, [0, 1]),
+        (2, [0, 1, 2, 3]),
+    ]
+    second = statistics[1]
+    assert (second["mean"], second["worst"], second["worst_seed"]) == (6.5, 5.0, 0)
+    assert second["iqm"] == pytest.approx(6.5)  # the middle two of 5, 6, 7, 8
+    assert second["std"] == pytest.approx(np.std([5, 6, 7, 8], ddof=1))
+    low, high = second["ci_mean"]
+    assert 5.0 <= low < 6.5 < high <= 8.0
+    assert f"| `four-rooms` (config 2) | OPEB | 4 | 6.50 ± 1.29 | 5.00 (0) | 6.50 | [{low:.2f}" in (
+        table
+    )
+    assert "IQM" in result.stdout and "95% CI of the mean" in result.stdout
