@@ -50,7 +50,7 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from opeb_cli.checkpoint import Checkpoint, load_checkpoint
+from opeb_cli.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from opeb_cli.config import Config
 from opeb_cli.resolve import (
     ConfigError,
@@ -583,11 +583,13 @@ def _progress(job: Job) -> str:
 
 
 def _outcome(job: Job) -> str:
-    updates = job.latest.get("updates", "?")
-    text = f"{job.state} at update {updates}/{job.total}"
-    if job.state in ("done", "interrupted") or (job.folder / CHECKPOINT_NAME).exists():
-        text += f"; checkpoint {job.folder / CHECKPOINT_NAME}"
-    return text
+    """How a seed's process ended, with its checkpoint's update count (not its last record's)."""
+    path = job.folder / CHECKPOINT_NAME
+    try:
+        updates = load_checkpoint(path).counters.get("updates", "?")
+    except CheckpointError:
+        return f"{job.state}; no checkpoint"
+    return f"{job.state} at update {updates}/{job.total}; checkpoint {path}"
 
 
 def _table(jobs: list[Job]) -> Table:
