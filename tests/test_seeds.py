@@ -264,20 +264,19 @@ def test_eval_of_a_seed_folder_refuses_dump_and_notes_untrained_seeds(
 
 
 @pytest.mark.slow
-def test_two_real_smoke_seeds_train_and_evaluate(runner, workdir, short_fits) -> None:
+def test_two_real_smoke_seeds_train_in_their_own_processes(runner, workdir) -> None:
+    # Real training in the children (what each seed's evaluation does is the single-run
+    # command's, tested in test_cli; the seed folder's evaluation is tested above).
     pytest.importorskip("jax")
     result = runner.invoke(app, [*TINY_RUN, "--seeds", "0-1", "--out", "run"])
     assert result.exit_code == 0, result.output
-    curves = [
-        [json.loads(line)["reward"] for line in (workdir / f"run/seed-{s}/metrics.jsonl").open()]
+    records = [
+        [json.loads(line) for line in (workdir / f"run/seed-{s}/metrics.jsonl").open()]
         for s in (0, 1)
     ]
-    assert len(curves[0]) == len(curves[1]) == 12 and curves[0] != curves[1]
-    result = runner.invoke(app, ["eval", "run", "--samples", "200", "--json"])
-    assert result.exit_code == 0, result.output
-    report = json.loads(result.stdout)
-    assert report["training_seeds"] == [0, 1]
-    assert all(np.isfinite(report["nats"]))
-    assert report["statistics"]["mean"] == pytest.approx(np.mean(report["nats"]))
+    assert [row["updates"] for row in records[0]] == list(range(2, 25, 2))
+    assert [row["updates"] for row in records[1]] == list(range(2, 25, 2))
+    assert [row["reward"] for row in records[0]] != [row["reward"] for row in records[1]]
     for seed in (0, 1):
-        assert json.loads((workdir / f"run/seed-{seed}/eval.json").read_text())["samples"] == 200
+        checkpoint = load_checkpoint(workdir / f"run/seed-{seed}")
+        assert checkpoint.config["seed"] == seed and checkpoint.counters["updates"] == 24
