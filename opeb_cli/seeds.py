@@ -17,9 +17,9 @@ from each seed's ``metrics.jsonl``.
 
 Ctrl-C (SIGINT) is passed to every running seed, which stops after its current update and writes
 its checkpoint; seeds not started yet are not started; the command exits with code 130. A second
-Ctrl-C is passed on too (each seed then aborts, keeping its last checkpoint). SIGTERM is passed on
-as SIGTERM. The children run in their own process group, so a terminal's Ctrl-C reaches them once,
-through this process.
+Ctrl-C is passed on too (each seed then aborts, keeping its last checkpoint). SIGTERM does the same
+(the seeds get SIGINT, so that each writes its checkpoint) and exits with code 143. The children
+run in their own process group, so a terminal's Ctrl-C reaches them once, through this process.
 
 ``opeb train --resume RUN`` resumes every seed of ``seeds.json``: a seed whose checkpoint has its
 whole budget is left alone, one with a checkpoint is resumed (``opeb train --resume RUN/seed-N``),
@@ -464,7 +464,7 @@ def run_jobs(jobs: list[Job], run: Path, console: Console) -> None:
                 for job in running:
                     while job.signalled < stop.count and job.process is not None:
                         try:
-                            job.process.send_signal(stop.signum)
+                            job.process.send_signal(signal.SIGINT)
                         except ProcessLookupError:
                             pass
                         job.signalled += 1
@@ -507,7 +507,8 @@ class _NoLive:
 def _announce(console: Console, stop: _Stop) -> None:
     stop.announced = stop.count
     if stop.signum == signal.SIGTERM:
-        _say(console, "SIGTERM: passed on to every running seed; no further seed starts")
+        _say(console, "SIGTERM: every running seed gets Ctrl-C (SIGINT) and writes its checkpoint; "
+                      "no further seed starts")  # fmt: skip
     elif stop.count == 1:
         _say(
             console,
@@ -562,9 +563,12 @@ def _read_records(job: Job) -> bool:
 
 def _finish(job: Job, code: int) -> None:
     job.ended = time.monotonic()
+    stopped = (130, 128 + signal.SIGTERM, -signal.SIGINT, -signal.SIGTERM)
     if code == 0:
         job.state = "done"
-    elif code == 130:
+    elif code == 130 or (job.signalled and code in stopped):
+        # A seed signalled before its training began (still starting up) ends without a
+        # checkpoint of its own; it starts from the beginning on resume.
         job.state = "interrupted"
     elif code < 0:
         job.state = f"killed by {signal.Signals(-code).name}"

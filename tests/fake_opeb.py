@@ -2,7 +2,8 @@
 
 For the tests of ``opeb train --seeds``, whose seeds train in child processes: here the JAX
 backend is :class:`conftest.FakeBackend` (each update sleeps ``OPEB_TEST_STEP_SECONDS``, default
-0), and a multi-seed parent started from this script starts its children with it too.
+0; the seed ``OPEB_TEST_FAILING_SEED`` fails at its third update with a non-finite value), and a
+multi-seed parent started from this script starts its children with it too.
 """
 
 from __future__ import annotations
@@ -23,7 +24,16 @@ from opeb_cli.app import main  # noqa: E402
 
 fake = FakeBackend()
 delay = float(os.environ.get("OPEB_TEST_STEP_SECONDS", "0"))
-fake.step = lambda hooks, update: time.sleep(delay)
+failing = os.environ.get("OPEB_TEST_FAILING_SEED")
+
+
+def step(hooks: object, update: int) -> None:
+    time.sleep(delay)
+    if failing is not None and hooks.config.seed == int(failing) and update == 3:
+        raise FloatingPointError("the loss is not finite (a test's failing seed)")
+
+
+fake.step = step
 real = backends.get_backend
 backends.get_backend = lambda name: fake if name == "jax" else real(name)
 seeds.child_command = lambda: [sys.executable, str(Path(__file__).resolve())]

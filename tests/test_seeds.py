@@ -146,6 +146,23 @@ def test_resume_of_a_multi_seed_folder_leaves_complete_seeds_and_finishes_the_re
     assert_one_line_error(again, "already has its whole budget")
 
 
+def test_a_failing_seed_does_not_stop_the_others_and_exits_1(
+    runner, workdir, fake_children, monkeypatch
+) -> None:
+    monkeypatch.setenv("OPEB_TEST_FAILING_SEED", "1")
+    args = [*FAKE_TRAIN, "--seeds", "0-2", "--set", "budget.updates=5", "--out", "run"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 1, result.output
+    lines = result.stderr.strip().splitlines()
+    assert lines == [
+        f"error: training stopped: seed(s) 1 of run failed (see {Path('run/logs')}); continue "
+        "with: opeb train --resume run"
+    ]
+    assert "seed 1 failed (exit 1)" in result.stdout and "not finite" in result.stdout
+    assert [updates_of(workdir / f"run/seed-{seed}") for seed in (0, 2)] == [5, 5]
+    assert not (workdir / "run/seed-1/run.ckpt").exists()
+
+
 def test_resume_of_a_multi_seed_folder_refuses_what_does_not_fit(
     runner, workdir, fake_children
 ) -> None:
