@@ -62,10 +62,16 @@ def evaluate_seeds(
                      backend=backend)  # fmt: skip
         per_seed.append({"training_seed": number, "run_dir": str(folder),
                          **json.loads(captured.getvalue())})  # fmt: skip
-    nats = [float(row["nats"]) for row in per_seed]
-    summary = stats.summarize([nats])
-    worst = min(per_seed, key=lambda row: row["nats"])
-    summary["worst_seed"] = worst["training_seed"]
+    nats = [row["nats"] for row in per_seed]  # None where the evaluation was not finite
+    scored = [row for row in per_seed if isinstance(row["nats"], int | float)]
+    if len(scored) < len(per_seed):
+        left_out = ", ".join(str(row["training_seed"]) for row in per_seed if row not in scored)
+        typer.echo(f"note: seed(s) {left_out} scored no finite nats; left out of the statistics",
+                   err=True)  # fmt: skip
+    if not scored:
+        raise CheckpointError(f"no seed of {str(run)!r} scored finite nats")
+    summary = stats.summarize([[float(row["nats"]) for row in scored]])
+    summary["worst_seed"] = min(scored, key=lambda row: row["nats"])["training_seed"]
     report = {
         "run": str(run),
         "training_seeds": [row["training_seed"] for row in per_seed],
@@ -86,7 +92,7 @@ def evaluate_seeds(
     table = Table("training seed", "I^V (nats)", "± (evaluator's stderr)", "samples",
                   title=f"I^V(Z; S_n) of each seed of {run}")  # fmt: skip
     for row in per_seed:
-        table.add_row(str(row["training_seed"]), f"{row['nats']:.3f}", f"{row['stderr']:.3f}",
+        table.add_row(str(row["training_seed"]), _number(row["nats"]), _number(row["stderr"]),
                       f"{row['samples']:,}")  # fmt: skip
     console.print(table)
     overall = Table(title="over training seeds", show_header=False)
@@ -96,3 +102,7 @@ def evaluate_seeds(
         overall.add_row(name, value)
     console.print(overall)
     return report
+
+
+def _number(value: Any) -> str:
+    return f"{value:.3f}" if isinstance(value, int | float) else "not finite"

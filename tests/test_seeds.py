@@ -297,3 +297,25 @@ def test_two_real_smoke_seeds_train_in_their_own_processes(runner, workdir) -> N
     for seed in (0, 1):
         checkpoint = load_checkpoint(workdir / f"run/seed-{seed}")
         assert checkpoint.config["seed"] == seed and checkpoint.counters["updates"] == 24
+
+
+def test_eval_of_a_seed_folder_leaves_non_finite_nats_out_of_the_statistics(
+    runner, make_checkpoint, monkeypatch, tmp_path
+) -> None:
+    run = tmp_path / "many"
+    fake_seeds(run, make_checkpoint, [0, 1, 2])
+    scores = iter([float("nan"), 3.0, 4.0])
+
+    def score(skillset, samples, seed, backend):
+        result = fake_result(samples)
+        result.nats = next(scores)
+        return result
+
+    monkeypatch.setattr(evaluation, "evaluate_skillset", score)
+    result = runner.invoke(app, ["eval", str(run), "--samples", "100", "--json"])
+    assert result.exit_code == 0, result.output
+    assert "seed(s) 0 scored no finite nats" in result.stderr
+    report = json.loads(result.stdout)
+    assert report["nats"] == [None, 3.0, 4.0]
+    assert (report["statistics"]["seeds"], report["statistics"]["mean"]) == (2, 3.5)
+    assert report["statistics"]["worst_seed"] == 1
