@@ -128,6 +128,14 @@ def train(
         typer.Option("--set", metavar="KEY.PATH=VALUE", help="Override one key (repeatable)."),
     ] = None,
     seed: Annotated[int | None, typer.Option(help="Training seed.")] = None,
+    seeds: Annotated[
+        str | None,
+        typer.Option(
+            metavar="LIST",
+            help="Train several seeds, each into RUN/seed-N: 0-9, 0,3,7 or 0-2,5 (one process "
+            "per seed, one per CPU core at a time).",
+        ),
+    ] = None,
     out: Annotated[
         Path | None, typer.Option(help="Run folder; default: runs/<env>-<estimator>-<time>.")
     ] = None,
@@ -177,9 +185,20 @@ def train(
 
     Several processes (hosts, GPUs) train one run with --coordinator, --num-processes and
     --process-id, or under torchrun; process 0 writes the run folder (opeb devices).
+
+    --seeds trains every seed into --out/seed-N; --resume on such a folder resumes every seed.
     """
     flags = (coordinator, num_processes, process_id)
     _allow_code([env] if env is not None else [], trust_env)
+    from opeb_cli import seeds as multi_seed
+
+    if seeds is not None or (resume is not None and multi_seed.is_multi_seed(resume)):
+        multi_seed.refuse_combinations(seeds=seeds, seed=seed, resume=resume, flags=flags)
+        options = dict(env=env, backend=backend, algo=algo, preset=preset,
+                       config_file=config_file, sets=sets or [], out=out, console=Console())
+        if resume is not None:
+            return multi_seed.resume_seeds(resume, **options)
+        return multi_seed.train_seeds(seeds, **options)
     if resume is not None:
         from opeb_cli.resume import plan_resume
 
@@ -244,8 +263,16 @@ def evaluate(
     ] = None,
     trust_env: TrustEnv = False,
 ) -> None:
-    """Measure I^V(Z; S_n) in nats with a fresh posterior (docs/evaluation.md); writes eval.json."""
-    from opeb_cli import evaluation
+    """Measure I^V(Z; S_n) in nats with a fresh posterior (docs/evaluation.md); writes eval.json.
+
+    On a folder of seeds (opeb train --seeds) evaluates every seed, then the statistics over them.
+    """
+    from opeb_cli import evaluation, seed_eval, seeds
+
+    if seeds.is_multi_seed(checkpoint):
+        options = dict(samples=samples, seed=seed, as_json=as_json, dump=dump, backend=backend)
+        seed_eval.evaluate_seeds(checkpoint, **options)
+        return
 
     _allow_code([], trust_env)
     ckpt, skillset, path = _open_skillset(checkpoint)
@@ -389,8 +416,10 @@ def report(
 ) -> None:
     """Train (or gather) seeds x algorithms x environments; write Table 1 and a nats plot.
 
-    Writes table.md, results.json and nats-vs-interactions.png into --out; a run folder
-    --out/runs/ENV/ALGO/seed-N that holds a run.ckpt is gathered, not trained again.
+    Writes table.md, results.json, statistics.json and nats-vs-interactions.png into --out; a
+    run folder --out/runs/ENV/ALGO/seed-N that holds a run.ckpt is gathered, not trained again.
+
+    Runs are grouped by env, algo and config without the seed; a copied run is counted once.
     """
     from opeb_cli import report as reporting
 
@@ -411,12 +440,13 @@ def report(
         folders.append(folder)
     for folder in gather or []:
         folders += [path for path in reporting.find_runs(folder) if path not in folders]
+    folders = reporting.unique_runs(folders, Console(stderr=True))
     if not folders:
         raise RunDirError("nothing to report: no runs to train and none found under --from")
     results = [reporting.load_result(folder, samples, console) for folder in folders]
-    table, data, figure = reporting.write_report(results, out)
+    table, *written = reporting.write_report(results, out)
     typer.echo(table.read_text("utf-8"))
-    for path in (table, data, figure):
+    for path in (table, *written):
         console.print(f"wrote {path}", markup=False, highlight=False, soft_wrap=True)
 
 
