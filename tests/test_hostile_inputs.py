@@ -15,7 +15,6 @@ import resource
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
@@ -258,16 +257,20 @@ def test_duplicate_yaml_keys_are_refused(runner, workdir) -> None:
 
 
 def run_cli(args: list[str], cwd: Path, env: dict[str, str] | None = None) -> tuple:
-    """Run ``opeb`` in a child; return it, its wall seconds and its peak memory in MiB."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    start = time.monotonic()
+    """Run ``opeb`` in a child; return it, its CPU seconds and its peak memory in MiB.
+
+    CPU seconds, not wall seconds: the time the command itself took, whatever else the machine
+    (another test worker) is doing. Peak memory is the largest child's so far; this file's
+    earlier children are all small.
+    """
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     done = subprocess.run(
         [sys.executable, "-m", "opeb_cli", *args], cwd=cwd, capture_output=True, text=True,
         timeout=60, env={**os.environ, **(env or {})},
     )
-    seconds = time.monotonic() - start
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return done, seconds, max(peak, before) / 1024
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    seconds = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return done, seconds, after.ru_maxrss / 1024
 
 
 def assert_one_line_child(done, *expected: str) -> None:

@@ -98,7 +98,7 @@ def test_seeds_train_each_into_its_own_run_folder(runner, workdir, fake_children
     run = workdir / "run"
     assert json.loads((run / "seeds.json").read_text())["seeds"] == [0, 2, 3]
     assert sorted(path.name for path in run.iterdir()) == [
-        "config.yaml", "logs", "seed-0", "seed-2", "seed-3", "seeds.json",
+        ".lock", "config.yaml", "logs", "seed-0", "seed-2", "seed-3", "seeds.json",
     ]  # fmt: skip
     for seed in (0, 2, 3):
         folder = run / f"seed-{seed}"
