@@ -102,6 +102,22 @@ def test_a_checkpoint_naming_a_shell_command_runs_nothing(runner, workdir, comma
     assert not marker.exists()
 
 
+def test_seeds_refuse_a_shell_command_from_a_file(runner, workdir) -> None:
+    marker = workdir / "PWNED"
+    (workdir / "evil.yaml").write_text(f'env: "{shell_spec(marker)}"\n')
+    fresh = runner.invoke(app, ["train", "--seeds", "0-1", "--config", "evil.yaml", "--out", "r"])
+    assert_one_line_error(fresh, "would import the Python module 'subprocess'")
+    assert not (workdir / "r").exists()
+    run = workdir / "handed"  # a seed folder someone handed over, its shared config rewritten
+    (run / "seed-0").mkdir(parents=True)
+    (run / "seeds.json").write_text(json.dumps({"format": "opeb-seeds", "version": 1,
+                                                "seeds": [0]}))
+    (run / "config.yaml").write_text(f'env: "{shell_spec(marker)}"\n')
+    resumed = runner.invoke(app, ["train", "--resume", str(run)])
+    assert_one_line_error(resumed, "would import the Python module 'subprocess'")
+    assert not marker.exists()
+
+
 def test_set_env_from_a_copied_command_is_refused_too(runner, workdir) -> None:
     marker = workdir / "PWNED"
     result = runner.invoke(app, [*SMOKE, "--set", f"env={shell_spec(marker)}"])
