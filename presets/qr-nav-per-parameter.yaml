@@ -2,7 +2,7 @@
 # critic and inner critic per policy parameter (426 of them, plus one for the skill side), all
 # vmapped. Copies are warm-started from the shared reward functions at every update and
 # fine-tuned with a small Adam step (larger steps drown the finite differences in noise: see the
-# README's notes on the per-parameter estimator).
+# notes on the per-parameter estimator in docs/estimators.md).
 description: RGB QR code navigation, the paper's per-parameter estimator (426 copies), 19 minutes on 2 CPU cores.
 env: qr-nav
 estimator: per-parameter

@@ -2,7 +2,7 @@
 # critic and inner critic per policy parameter (655 of them, plus one for the skill side), all
 # vmapped. Copies are warm-started from the shared reward functions at every update and
 # fine-tuned with a small Adam step (larger steps drown the finite differences in noise: see the
-# README's notes on the per-parameter estimator).
+# notes on the per-parameter estimator in docs/estimators.md).
 description: RGB QR code pick-and-place, the paper's per-parameter estimator (655 copies), 19 minutes on 2 CPU cores.
 env: qr-pick-place
 estimator: per-parameter
