@@ -24,6 +24,7 @@ import backends
 import environments
 import presets
 from backends.core import count_parameters
+from opeb_cli import provenance
 from opeb_cli.algos import check_backend
 from opeb_cli.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from opeb_cli.config import policy_sizes_of
@@ -74,7 +75,7 @@ app = typer.Typer(
     cls=_Group,
     help="Off-Policy Empowerment Bandits: learn skills with high empowerment from replay.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
     pretty_exceptions_show_locals=False,
 )
 presets_app = typer.Typer(help="The shipped presets.", no_args_is_help=True)
@@ -83,6 +84,28 @@ viz_app = typer.Typer(help="Figures of a trained skillset.", no_args_is_help=Tru
 app.add_typer(presets_app, name="presets")
 app.add_typer(envs_app, name="envs")
 app.add_typer(viz_app, name="viz")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        for line in provenance.version_lines():
+            typer.echo(line)
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version",
+            callback=_print_version,
+            is_eager=True,
+            help="Print opeb's version and those of Python and the frameworks, then exit.",
+        ),
+    ] = False,
+) -> None:
+    """Off-Policy Empowerment Bandits: learn skills with high empowerment from replay."""
 
 
 @app.command()
@@ -243,6 +266,7 @@ def evaluate(
         "seed": seed,
         "samples": result.samples,
         "checkpoint": str(path),
+        "provenance": provenance.provenance(),
     })
     try:
         (path.parent / "eval.json").write_text(json.dumps(report, indent=2) + "\n", "utf-8")

@@ -32,7 +32,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from backends.protocol import Backend
-from opeb_cli import history
+from opeb_cli import history, provenance
 from opeb_cli.checkpoint import Checkpoint, save_checkpoint
 from opeb_cli.config import Config
 from opeb_cli.resolve import ConfigError
@@ -145,6 +145,7 @@ class RunHooks:
         self._latest: dict[str, float] = {}
         self._started = time.monotonic()
         self._seconds_before = 0.0 if resumed is None else float(resumed.get("train_seconds", 0))
+        self.provenance = provenance.provenance()
 
     def record(self, metrics: dict[str, Any]) -> None:
         row = jsonable(metrics)
@@ -228,6 +229,7 @@ class RunHooks:
             "algo": config.algo,
             "estimator": config.estimator,
             "counters": jsonable(counters),
+            "provenance": self.provenance,
         }
 
 
@@ -336,6 +338,7 @@ def run_training(
         hooks = RunHooks(
             config, out_dir, metrics, console, progress, None if resume is None else resume.counters
         )
+        provenance.write_run_json(out_dir, hooks.provenance, resumed=resume is not None)
         previous = signal.signal(signal.SIGINT, hooks.interrupt) if in_main_thread else None
         try:
             with progress if progress is not None else nullcontext():

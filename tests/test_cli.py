@@ -230,7 +230,7 @@ def test_eval_json_prints_exactly_one_object(runner, make_checkpoint, monkeypatc
     assert set(report) == {
         "nats", "stderr", "exp_nats", "h_z", "h_z_given_sn", "skills_executed",
         "primitive_steps", "train_seconds", "backend", "eval_backend", "devices", "env", "seed",
-        "samples", "checkpoint",
+        "samples", "checkpoint", "provenance",
     }
     assert (report["seed"], report["skills_executed"], report["train_seconds"]) == (3, 192, 1.5)
 
