@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-import yaml
 from pydantic import ValidationError
 from rich.console import Console
 from rich.table import Table
@@ -23,11 +22,9 @@ from typer.core import TyperGroup
 import backends
 import environments
 import presets
-from backends.core import count_parameters
 from opeb_cli import provenance
 from opeb_cli.algos import check_backend
 from opeb_cli.checkpoint import Checkpoint, CheckpointError, load_checkpoint
-from opeb_cli.config import policy_sizes_of
 from opeb_cli.distributed import DistributedSetupError
 from opeb_cli.resolve import ConfigError, describe_validation_error, resolve_config
 from opeb_cli.skillset import Skillset
@@ -408,51 +405,32 @@ def report(
 
 
 @presets_app.command("list")
-def presets_list() -> None:
+def presets_list(
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON list.")] = False,
+) -> None:
     """Name, environment, estimator, policy size, budget and description of every preset."""
-    table = Table("name", "environment", "estimator", "|theta|", "budget", "description")
-    for name in presets.names():
-        try:
-            config = resolve_config(None, name, None, [], None, None)
-        except ConfigError as error:  # e.g. a gym: preset without Gymnasium installed
-            raw = presets.load(name)
-            row = (str(raw.get("env", "")), str(raw.get("estimator", "")), "?", "")
-            table.add_row(name, *row, f"unavailable here: {error}")
-            continue
-        env = environments.get_environment(config.env)
-        n_theta = count_parameters(policy_sizes_of(config, env))
-        budget = f"{config.budget.updates} updates"
-        if config.budget.seconds is not None:
-            budget += f" / {config.budget.seconds:g} s"
-        table.add_row(name, config.env, config.estimator, str(n_theta), budget, config.description)
-    Console().print(table)
+    from opeb_cli import listing
+
+    listing.print_rows(listing.preset_rows(), listing.PRESET_COLUMNS, as_json, Console())
 
 
 @presets_app.command("show")
 def presets_show(name: Annotated[str, typer.Argument(help="Preset name.")]) -> None:
-    """The full config a preset resolves to, over the defaults, as YAML."""
+    """The full config a preset resolves to, over the defaults, as YAML with each key's meaning."""
+    from opeb_cli import listing
+
     config = resolve_config(None, name, None, [], None, None)
-    typer.echo(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False), nl=False)
+    typer.echo(listing.commented_yaml(config), nl=False)
 
 
 @envs_app.command("list")
-def envs_list() -> None:
+def envs_list(
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON list.")] = False,
+) -> None:
     """Name, source, sizes and description of every environment (built-in, plug-in, Gymnasium)."""
-    table = Table("name", "source", "obs_dim", "action_dim", "skill_dim", "description")
-    for row in environments.listing():
-        if row.name.startswith("gym:"):
-            sizes = ("-", "-", "-")
-            about = "a Gymnasium task with Box spaces; options n, skill_dim, seed, action_noise"
-        else:
-            try:
-                env = environments.get_environment(row.name)
-            except environments.UnknownEnvironmentError as error:
-                table.add_row(row.name, row.source, "?", "?", "?", f"cannot load: {error}")
-                continue
-            sizes = (str(env.obs_dim), str(env.action_dim), str(env.skill_dim))
-            about = env.description
-        table.add_row(row.name, row.source, *sizes, about)
-    Console().print(table)
+    from opeb_cli import listing
+
+    listing.print_rows(listing.env_rows(), listing.ENV_COLUMNS, as_json, Console())
 
 
 @envs_app.command("check")

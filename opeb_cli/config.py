@@ -80,7 +80,9 @@ def exploring_layout(interaction: InteractionConfig) -> tuple[int, int]:
 
 class PolicyConfig(_Section):
     hidden: list[int] = Field([32], description="Hidden widths of the skill-conditioned policy pi.")
-    activation: Literal["tanh", "relu", "elu"] = "tanh"
+    activation: Literal["tanh", "relu", "elu"] = Field(
+        "tanh", description="Hidden-layer activation of the policy."
+    )
     init_scale: float = Field(
         0.1,
         gt=0,
@@ -117,7 +119,9 @@ class RewardConfig(_Section):
         2, ge=1, description="Dimension of z_n, the latent of p_eta and p_alpha."
     )
     hidden: list[int] = Field([64, 64], description="Hidden widths of p_eta, p_alpha, q_phi, Q_KL.")
-    activation: Literal["tanh", "relu", "elu"] = "elu"
+    activation: Literal["tanh", "relu", "elu"] = Field(
+        "elu", description="Hidden-layer activation of the reward functions' networks."
+    )
     batch: int = Field(
         128, ge=1, description="Skills and replay transitions per reward-function step."
     )
