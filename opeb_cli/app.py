@@ -64,8 +64,8 @@ class _Group(TyperGroup):
         except (FloatingPointError, TrainingFailed) as error:
             typer.echo(f"error: training stopped: {error}", err=True)
             raise typer.Exit(1) from None
-        except TrainingInterrupted:
-            raise typer.Exit(130) from None
+        except TrainingInterrupted as stopped:
+            raise typer.Exit(stopped.exit_code) from None
 
 
 app = typer.Typer(
@@ -159,7 +159,7 @@ def train(
 ) -> None:
     """Train a skillset; writes config.yaml, metrics.jsonl and run.ckpt into the run folder.
 
-    Ctrl-C writes the checkpoint, prints where, and exits with code 130.
+    Ctrl-C (or SIGTERM) writes the checkpoint, prints where, and exits with code 130 (143).
 
     --algo eb|vic|gcrl trains one of the paper's baselines instead of OPEB (JAX backend only).
 

@@ -3,9 +3,10 @@
 A run folder holds ``config.yaml`` (the resolved config), ``metrics.jsonl`` (one JSON object per
 record, non-finite numbers as ``null``), ``run.ckpt`` (the latest checkpoint) and the ones before
 it in ``checkpoints/`` (:mod:`opeb_cli.history`). On a terminal a progress bar shows the updates
-done and a few key metrics; otherwise each record prints one plain line. The first Ctrl-C asks
-the backend to stop after the current update and write its checkpoint, then exits with code 130;
-a second one aborts at once, keeping the last checkpoint. A run resumed from a checkpoint
+done and a few key metrics; otherwise each record prints one plain line. The first Ctrl-C or
+SIGTERM asks the backend to stop after the current update and write its checkpoint, then exits
+with code 130 or 143 (:mod:`opeb_cli.signals`); a second one aborts at once, keeping the last
+checkpoint. A run resumed from a checkpoint
 (:mod:`opeb_cli.resume`) continues in its own folder and appends to its ``metrics.jsonl``. In a
 run of several processes (:mod:`opeb_cli.distributed`) process 0 alone writes; the others train
 with :class:`FollowerHooks`, which write nothing.
@@ -18,7 +19,6 @@ import json
 import math
 import os
 import re
-import signal
 import threading
 import time
 from contextlib import nullcontext
@@ -32,7 +32,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from backends.protocol import Backend
-from opeb_cli import history, provenance
+from opeb_cli import history, provenance, signals
 from opeb_cli.checkpoint import Checkpoint, save_checkpoint
 from opeb_cli.config import Config
 from opeb_cli.resolve import ConfigError
@@ -56,7 +56,11 @@ class RunDirError(ValueError):
 
 
 class TrainingInterrupted(Exception):
-    """Ctrl-C ended training (exit code 130); what was saved has been printed."""
+    """Ctrl-C (exit code 130) or SIGTERM (143) ended training; what was saved has been printed."""
+
+    def __init__(self, exit_code: int = 130) -> None:
+        super().__init__(exit_code)
+        self.exit_code = exit_code
 
 
 class TrainingFailed(RuntimeError):
@@ -211,13 +215,13 @@ class RunHooks:
         return self.stop_reason is not None
 
     def interrupt(self, signum: int, frame: Any) -> None:
-        """SIGINT handler: the first asks to stop and checkpoint, the second aborts."""
-        if self.stop_reason == "Ctrl-C":
+        """SIGINT and SIGTERM handler: the first asks to stop and checkpoint, the second aborts."""
+        if signals.exit_code_of(self.stop_reason) is not None:
             raise KeyboardInterrupt
-        self.stop_reason = "Ctrl-C"
+        self.stop_reason = reason = signals.reason_of(signum)
         self.console.print(
-            "Ctrl-C: stopping after this update and writing the checkpoint "
-            "(press Ctrl-C again to abort without it)"
+            f"{reason}: stopping after this update and writing the checkpoint "
+            f"(press Ctrl-C again to abort without it)"
         )
 
     def _meta(self, counters: dict[str, Any]) -> dict[str, Any]:
@@ -254,11 +258,11 @@ class FollowerHooks:
         return False
 
     def interrupt(self, signum: int, frame: Any) -> None:
-        """SIGINT (``torchrun`` passes Ctrl-C to every process): wait for process 0's decision;
-        a second one aborts."""
-        if self.stop_reason == "Ctrl-C":
+        """SIGINT or SIGTERM (``torchrun`` and schedulers signal every process): wait for process
+        0's decision; a second one aborts."""
+        if signals.exit_code_of(self.stop_reason) is not None:
             raise KeyboardInterrupt
-        self.stop_reason = "Ctrl-C"
+        self.stop_reason = signals.reason_of(signum)
 
 
 def follow_training(
@@ -271,19 +275,19 @@ def follow_training(
     """
     hooks = FollowerHooks(config)
     in_main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, hooks.interrupt) if in_main_thread else None
+    previous = signals.install(hooks.interrupt) if in_main_thread else None
     try:
         if resume is None:
             backend.train(config, hooks)
         else:
             backend.train(config, hooks, resume=resume.state)
     except KeyboardInterrupt:
-        raise TrainingInterrupted from None
+        raise TrainingInterrupted(signals.exit_code_of(hooks.stop_reason) or 130) from None
     finally:
-        if in_main_thread:
-            signal.signal(signal.SIGINT, previous or signal.SIG_DFL)
-    if hooks.stop_reason == "Ctrl-C":
-        raise TrainingInterrupted
+        signals.restore(previous)
+    code = signals.exit_code_of(hooks.stop_reason)
+    if code is not None:
+        raise TrainingInterrupted(code)
 
 
 def run_training(
@@ -339,7 +343,7 @@ def run_training(
             config, out_dir, metrics, console, progress, None if resume is None else resume.counters
         )
         provenance.write_run_json(out_dir, hooks.provenance, resumed=resume is not None)
-        previous = signal.signal(signal.SIGINT, hooks.interrupt) if in_main_thread else None
+        previous = signals.install(hooks.interrupt) if in_main_thread else None
         try:
             with progress if progress is not None else nullcontext():
                 if resume is None:
@@ -347,13 +351,12 @@ def run_training(
                 else:
                     counters = backend.train(config, hooks, resume=resume.state)
         except KeyboardInterrupt:
-            _say(console, f"aborted by a second Ctrl-C: {hooks.last_good()}; {again}")
-            raise TrainingInterrupted from None
+            _say(console, f"aborted by a second signal: {hooks.last_good()}; {again}")
+            raise TrainingInterrupted(signals.exit_code_of(hooks.stop_reason) or 130) from None
         except FloatingPointError as error:
             raise error.__class__(f"{error}; {hooks.last_good()}") from None
         finally:
-            if in_main_thread:
-                signal.signal(signal.SIGINT, previous or signal.SIG_DFL)
+            signals.restore(previous)
     if not hooks.checkpoint_path.exists():
         raise RuntimeError(f"backend {backend.name!r} finished without writing a checkpoint")
     if hooks.stop_reason is not None:
@@ -367,9 +370,10 @@ def run_training(
         highlight=False,
     )
     _say(console, f"checkpoint: {hooks.checkpoint_path}")
-    if hooks.stop_reason == "Ctrl-C":
-        _say(console, f"interrupted by Ctrl-C; {again}")
-        raise TrainingInterrupted
+    code = signals.exit_code_of(hooks.stop_reason)
+    if code is not None:
+        _say(console, f"interrupted by {hooks.stop_reason}; {again}")
+        raise TrainingInterrupted(code)
     return hooks.checkpoint_path
 
 

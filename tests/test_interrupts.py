@@ -1,4 +1,4 @@
-"""A real training process stopped by Ctrl-C (SIGINT) or killed outright (SIGKILL), then resumed.
+"""A real training stopped by Ctrl-C (SIGINT), SIGTERM or killed outright (SIGKILL), then resumed.
 
 The subprocess runs ``opeb train`` through a small wrapper that makes every update last at least
 20 ms, so the signal lands mid-run on any machine. After SIGKILL at a random point, the resumed run
@@ -90,6 +90,27 @@ def test_ctrl_c_writes_a_checkpoint_says_where_and_exits_130(runner, tmp_path: P
     resumed = runner.invoke(app, ["train", "--resume", str(tmp_path / "run")])
     assert resumed.exit_code == 0, resumed.output
     assert recorded(tmp_path / "run") == list(range(1, 25))
+
+
+@pytest.mark.slow
+def test_sigterm_checkpoints_at_the_update_reached_exits_143_and_resumes(
+    runner, tmp_path: Path
+) -> None:
+    process = start(tmp_path)
+    wait_for_update(process, tmp_path / "run", 5)
+    process.send_signal(signal.SIGTERM)
+    output, _ = process.communicate(timeout=120)
+    assert process.returncode == 143, output
+    assert "SIGTERM: stopping after this update" in output
+    assert f"continue with: opeb train --resume {Path('run')}" in output
+    done = load_checkpoint(tmp_path / "run").counters["updates"]
+    assert 5 <= done < 24
+    # The checkpoint is at the last update recorded: nothing trained after it was lost.
+    assert recorded(tmp_path / "run") == list(range(1, done + 1))
+    resumed = runner.invoke(app, ["train", "--resume", str(tmp_path / "run")])
+    assert resumed.exit_code == 0, resumed.output
+    assert recorded(tmp_path / "run") == list(range(1, 25))
+    assert load_checkpoint(tmp_path / "run").counters["updates"] == 24
 
 
 @pytest.mark.slow
