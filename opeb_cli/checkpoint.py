@@ -40,8 +40,9 @@ The rest of the learner state, which ``opeb train --resume`` needs (``state.*``)
 The JAX backend derives these names from the key paths of its state pytree
 (:mod:`backends.jax.state`); another backend that writes and reads the same names and shapes can
 resume a run. Writing is atomic: a temporary file in the same folder, flushed and fsynced,
-renamed over the target, then the folder fsynced. Reading never unpickles (``allow_pickle=False``)
-and turns every problem into one :class:`CheckpointError` line.
+renamed over the target, then the folder fsynced; the file's mode is ``0666`` less the umask, as
+for any file the user writes (0644 under umask 022). Reading never unpickles
+(``allow_pickle=False``) and turns every problem into one :class:`CheckpointError` line.
 """
 
 from __future__ import annotations
@@ -106,6 +107,9 @@ def save_checkpoint(path: str | Path, checkpoint: Checkpoint) -> Path:
     payload[META_KEY] = np.frombuffer(json.dumps(meta).encode("utf-8"), dtype=np.uint8)
     handle, tmp_name = tempfile.mkstemp(prefix=".tmp-", suffix=".ckpt", dir=path.parent)
     try:
+        # mkstemp makes the file 0600; give it the mode open() would have: 0666 less the umask.
+        if hasattr(os, "fchmod"):
+            os.fchmod(handle, 0o666 & ~current_umask())
         with os.fdopen(handle, "wb") as stream:
             np.savez(stream, **payload)
             stream.flush()
@@ -116,6 +120,13 @@ def save_checkpoint(path: str | Path, checkpoint: Checkpoint) -> Path:
         raise
     fsync_folder(path.parent)
     return path
+
+
+def current_umask() -> int:
+    """The process's umask (read by setting it and putting it back at once)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def fsync_folder(folder: Path) -> None:

@@ -277,3 +277,18 @@ def test_a_full_disk_while_checkpointing_names_the_last_good_one(tmp_path, monke
     assert "update 20" in message and "No space left on device" in message
     assert f"last good checkpoint is {tmp_path / 'run.ckpt'} (update 10)" in message
     assert load_checkpoint(tmp_path / "run.ckpt").counters["updates"] == 10
+
+
+@pytest.mark.skipif(not hasattr(os, "fchmod"), reason="POSIX file modes")
+@pytest.mark.parametrize(("umask", "mode"), [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_checkpoint_mode_follows_the_umask(tmp_path: Path, umask: int, mode: int) -> None:
+    previous = os.umask(umask)
+    try:
+        path = save_checkpoint(tmp_path / "run.ckpt", Checkpoint(meta(), {"x": np.zeros(3)}))
+        plain = tmp_path / "plain.txt"
+        plain.write_text("written by open()")
+    finally:
+        os.umask(previous)
+    assert stat.S_IMODE(path.stat().st_mode) == mode == stat.S_IMODE(plain.stat().st_mode)
+    assert os.umask(previous) == previous  # the umask is left as it was
+    assert [item.name for item in tmp_path.iterdir() if item.name.startswith(".tmp-")] == []
