@@ -156,6 +156,10 @@ def train(
         int | None,
         typer.Option(help="Several processes: this one's index (default: JAX_PROCESS_ID or RANK)."),
     ] = None,
+    tensorboard: Annotated[
+        bool,
+        typer.Option(help="Also write the metrics as TensorBoard event files in RUN/tensorboard/."),
+    ] = False,
 ) -> None:
     """Train a skillset; writes config.yaml, metrics.jsonl and run.ckpt into the run folder.
 
@@ -178,6 +182,10 @@ def train(
     --process-id, or under torchrun; process 0 writes the run folder (opeb devices).
     """
     flags = (coordinator, num_processes, process_id)
+    if tensorboard:
+        from opeb_cli import tb_log
+
+        tb_log.check_available()
     if resume is not None:
         from opeb_cli.resume import plan_resume
 
@@ -200,7 +208,9 @@ def train(
         learner = backends.get_backend(plan.config.backend)
         learner.check()
         if _join_processes(plan.config.backend, *flags):
-            run_training(plan.config, learner, plan.run_dir, Console(), resume=plan)
+            run_training(
+                plan.config, learner, plan.run_dir, Console(), resume=plan, tensorboard=tensorboard
+            )
         else:
             follow_training(plan.config, learner, plan.run_dir, resume=plan)
         return
@@ -212,7 +222,7 @@ def train(
     # Every process checks before they meet: afterwards process 0 creates the folder.
     check_run_dir(run_dir)
     if _join_processes(config.backend, *flags):
-        run_training(config, learner, run_dir, Console())
+        run_training(config, learner, run_dir, Console(), tensorboard=tensorboard)
     else:
         follow_training(config, learner, run_dir)
 

@@ -150,11 +150,14 @@ class RunHooks:
         self._started = time.monotonic()
         self._seconds_before = 0.0 if resumed is None else float(resumed.get("train_seconds", 0))
         self.provenance = provenance.provenance()
+        self.tensorboard: Any = None  # a tb_log.TensorBoardLog with --tensorboard
 
     def record(self, metrics: dict[str, Any]) -> None:
         row = jsonable(metrics)
         self._metrics.write(json.dumps(row, allow_nan=False) + "\n")
         self._metrics.flush()
+        if self.tensorboard is not None:
+            self.tensorboard.record(row)
         self._latest.update(
             {key: row[key] for key in KEY_METRICS if isinstance(row.get(key), int | float)}
         )
@@ -296,6 +299,7 @@ def run_training(
     out_dir: Path,
     console: Console,
     resume: ResumePlan | None = None,
+    tensorboard: bool = False,
 ) -> Path:
     """Train ``config`` with ``backend`` into ``out_dir`` (or continue ``resume`` in its folder).
 
@@ -303,6 +307,7 @@ def run_training(
     the checkpoint is; a non-finite value raises ``FloatingPointError`` and a checkpoint that
     cannot be written :class:`TrainingFailed`, both naming the last good checkpoint. In a run of
     several processes this is process 0's part; the others run :func:`follow_training`.
+    ``tensorboard``: also write the records as TensorBoard event files (:mod:`opeb_cli.tb_log`).
     """
     budget = f"{config.budget.updates} updates"
     if config.budget.seconds is not None:
@@ -343,6 +348,10 @@ def run_training(
             config, out_dir, metrics, console, progress, None if resume is None else resume.counters
         )
         provenance.write_run_json(out_dir, hooks.provenance, resumed=resume is not None)
+        if tensorboard:
+            from opeb_cli.tb_log import TensorBoardLog
+
+            hooks.tensorboard = TensorBoardLog(out_dir, config.model_dump(mode="json"))
         previous = signals.install(hooks.interrupt) if in_main_thread else None
         try:
             with progress if progress is not None else nullcontext():
@@ -357,6 +366,8 @@ def run_training(
             raise error.__class__(f"{error}; {hooks.last_good()}") from None
         finally:
             signals.restore(previous)
+            if hooks.tensorboard is not None:
+                hooks.tensorboard.close()
     if not hooks.checkpoint_path.exists():
         raise RuntimeError(f"backend {backend.name!r} finished without writing a checkpoint")
     if hooks.stop_reason is not None:

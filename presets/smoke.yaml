@@ -22,4 +22,5 @@ per_parameter:
 logging:
   log_every: 10
   checkpoint_every: 50
-  quick_eval_every: 1000
+  quick_eval_every: 75    # two quick checks (updates 75 and 150), for the learning curve
+  quick_eval_samples: 2000
