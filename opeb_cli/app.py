@@ -336,6 +336,23 @@ def viz_entropies(
     console.print(f"wrote {written}", markup=False, highlight=False, soft_wrap=True)
 
 
+@viz_app.command("curves")
+def viz_curves(
+    runs: Annotated[
+        list[Path],
+        typer.Argument(help="Run folders, or folders of seed-N/ runs (a line each: mean ± std)."),
+    ],
+    out: Annotated[
+        Path | None, typer.Option(help="PNG to write; default: curves.png in the first folder.")
+    ] = None,
+) -> None:
+    """Draw quick nats against updates and against skills executed, as the paper's figure 5."""
+    from opeb_cli import curves
+
+    written = curves.draw_curves(runs, out or runs[0] / "curves.png")
+    Console().print(f"wrote {written}", markup=False, highlight=False, soft_wrap=True)
+
+
 @app.command()
 def devices(
     backend: Annotated[str, typer.Option(help="jax or torch.")] = "jax",
