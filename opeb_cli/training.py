@@ -29,12 +29,13 @@ from typing import IO, Any
 import numpy as np
 import yaml
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import Progress
 
 from backends.protocol import Backend
 from opeb_cli import history, provenance, signals
 from opeb_cli.checkpoint import Checkpoint, save_checkpoint
 from opeb_cli.config import Config
+from opeb_cli.progress import COMPILING, TRAINING, TrainingProgress, compact_metrics
 from opeb_cli.resolve import ConfigError
 from opeb_cli.resume import ResumePlan, prepare_run_dir
 
@@ -138,7 +139,7 @@ class RunHooks:
         self._progress = progress
         self._task = (
             progress.add_task(
-                "training",
+                COMPILING,
                 total=config.budget.updates,
                 completed=self.written_updates or 0,
                 metrics="",
@@ -147,6 +148,7 @@ class RunHooks:
             else None
         )
         self._latest: dict[str, float] = {}
+        self._updates_done = self.written_updates or 0
         self._started = time.monotonic()
         self._seconds_before = 0.0 if resumed is None else float(resumed.get("train_seconds", 0))
         self.provenance = provenance.provenance()
@@ -164,7 +166,11 @@ class RunHooks:
         shown = "  ".join(f"{key} {value:.4g}" for key, value in self._latest.items())
         done = row.get("updates", 0)
         if self._progress is not None and self._task is not None:
-            self._progress.update(self._task, completed=done, metrics=shown)
+            # should_stop, called after this record, counts update `done` itself.
+            self._updates_done = max(self._updates_done, int(done) - 1)
+            self._progress.update(self._task, completed=done, description=TRAINING, metrics=shown)
+            if isinstance(self._progress, TrainingProgress):
+                self._progress.show_metrics(compact_metrics(self._latest))
         else:
             elapsed = time.monotonic() - self._started
             self.console.print(
@@ -211,6 +217,12 @@ class RunHooks:
         return {"quick_nats": result.nats, "quick_stderr": result.stderr}
 
     def should_stop(self) -> bool:
+        """Called after every update: advances the bar, then checks the time budget."""
+        if self._progress is not None and self._task is not None:
+            self._updates_done += 1
+            self._progress.update(
+                self._task, completed=self._updates_done, description=TRAINING
+            )
         seconds = self.config.budget.seconds
         if self.stop_reason is None and seconds is not None:
             if self._seconds_before + time.monotonic() - self._started >= seconds:
@@ -329,18 +341,7 @@ def run_training(
         _say(console, f"resuming {out_dir} at update {resume.updates}: training {what}")
         for note in notes:
             _say(console, f"  {note}")
-    progress = (
-        Progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            TextColumn("{task.fields[metrics]}"),
-            console=console,
-        )
-        if console.is_terminal
-        else None
-    )
+    progress = TrainingProgress(console) if console.is_terminal else None
     again = f"continue with: opeb train --resume {out_dir}"
     in_main_thread = threading.current_thread() is threading.main_thread()
     with (out_dir / "metrics.jsonl").open("a", encoding="utf-8") as metrics:
