@@ -155,7 +155,7 @@ def test_quick_eval_hook_scores_the_skillset_in_the_arrays(
     fake_backend.step = lambda hooks, update: answers.append(hooks.quick_eval(fake_backend.arrays))
     result = runner.invoke(app, [*SMOKE, "--set", "budget.updates=1", "--out", "run"])
     assert result.exit_code == 0, result.output
-    assert calls == [("four-rooms", (250,), Config().logging.quick_eval_samples, 0, "jax")]
+    assert calls == [("four-rooms", (250,), SMOKE_CONFIG.logging.quick_eval_samples, 0, "jax")]
     assert answers == [{"quick_nats": 2.5, "quick_stderr": 0.1}]
 
 
