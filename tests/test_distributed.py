@@ -56,7 +56,7 @@ def environment(**extra: str) -> dict[str, str]:
 def check_run(run: Path, backend: str, devices: str) -> dict[str, np.ndarray]:
     """One valid run folder written by process 0 alone, which ``opeb eval`` reads."""
     assert sorted(path.name for path in run.iterdir()) == [
-        "checkpoints", "config.yaml", "metrics.jsonl", "run.ckpt"
+        "checkpoints", "config.yaml", "metrics.jsonl", "run.ckpt", "run.json"
     ]
     rows = (run / "metrics.jsonl").read_text().splitlines()
     assert len(rows) == 4  # one record per update, from process 0 only
