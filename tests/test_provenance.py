@@ -84,3 +84,9 @@ def test_train_and_eval_record_where_they_came_from(
     report = json.loads((run / "eval.json").read_text())
     assert report["nats"] == 1.0
     check_record(report["provenance"])
+
+
+def test_shell_completion_is_offered(runner) -> None:
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0, result.output
+    assert "--install-completion" in result.stdout and "--show-completion" in result.stdout
