@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-import yaml
 from pydantic import ValidationError
 from rich.console import Console
 from rich.table import Table
@@ -23,11 +22,9 @@ from typer.core import TyperGroup
 import backends
 import environments
 import presets
-from backends.core import count_parameters
-from opeb_cli import preflight
+from opeb_cli import preflight, provenance
 from opeb_cli.algos import check_backend
 from opeb_cli.checkpoint import Checkpoint, CheckpointError, load_checkpoint
-from opeb_cli.config import policy_sizes_of
 from opeb_cli.distributed import DistributedSetupError
 from opeb_cli.resolve import ConfigError, describe_validation_error, resolve_config
 from opeb_cli.run_lock import RunLockError, refuse_if_training
@@ -86,15 +83,15 @@ class _Group(TyperGroup):
         except (FloatingPointError, TrainingFailed) as error:
             typer.echo(f"error: training stopped: {error}", err=True)
             raise typer.Exit(1) from None
-        except TrainingInterrupted:
-            raise typer.Exit(130) from None
+        except TrainingInterrupted as stopped:
+            raise typer.Exit(stopped.exit_code) from None
 
 
 app = typer.Typer(
     cls=_Group,
     help="Off-Policy Empowerment Bandits: learn skills with high empowerment from replay.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
     pretty_exceptions_show_locals=False,
 )
 presets_app = typer.Typer(help="The shipped presets.", no_args_is_help=True)
@@ -103,6 +100,28 @@ viz_app = typer.Typer(help="Figures of a trained skillset.", no_args_is_help=Tru
 app.add_typer(presets_app, name="presets")
 app.add_typer(envs_app, name="envs")
 app.add_typer(viz_app, name="viz")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        for line in provenance.version_lines():
+            typer.echo(line)
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version",
+            callback=_print_version,
+            is_eager=True,
+            help="Print opeb's version and those of Python and the frameworks, then exit.",
+        ),
+    ] = False,
+) -> None:
+    """Off-Policy Empowerment Bandits: learn skills with high empowerment from replay."""
 
 
 @app.command()
@@ -164,11 +183,15 @@ def train(
         int | None,
         typer.Option(help="Several processes: this one's index (default: JAX_PROCESS_ID or RANK)."),
     ] = None,
+    tensorboard: Annotated[
+        bool,
+        typer.Option(help="Also write the metrics as TensorBoard event files in RUN/tensorboard/."),
+    ] = False,
     trust_env: TrustEnv = False,
 ) -> None:
     """Train a skillset; writes config.yaml, metrics.jsonl and run.ckpt into the run folder.
 
-    Ctrl-C writes the checkpoint, prints where, and exits with code 130.
+    Ctrl-C (or SIGTERM) writes the checkpoint, prints where, and exits with code 130 (143).
 
     --algo eb|vic|gcrl trains one of the paper's baselines instead of OPEB (JAX backend only).
 
@@ -190,12 +213,17 @@ def train(
     """
     flags = (coordinator, num_processes, process_id)
     _allow_code([env] if env is not None else [], trust_env)
+    if tensorboard:
+        from opeb_cli import tb_log
+
+        tb_log.check_available()
     from opeb_cli import seeds as multi_seed
 
     if seeds is not None or (resume is not None and multi_seed.is_multi_seed(resume)):
         multi_seed.refuse_combinations(seeds=seeds, seed=seed, resume=resume, flags=flags)
         options = dict(env=env, backend=backend, algo=algo, preset=preset,
-                       config_file=config_file, sets=sets or [], out=out, console=Console())
+                       config_file=config_file, sets=sets or [], out=out, console=Console(),
+                       child_flags=["--tensorboard"] if tensorboard else [])
         if resume is not None:
             return multi_seed.resume_seeds(resume, **options)
         return multi_seed.train_seeds(seeds, **options)
@@ -221,7 +249,9 @@ def train(
         learner = backends.get_backend(plan.config.backend)
         learner.check()
         if _join_processes(plan.config.backend, *flags):
-            run_training(plan.config, learner, plan.run_dir, Console(), resume=plan)
+            run_training(
+                plan.config, learner, plan.run_dir, Console(), resume=plan, tensorboard=tensorboard
+            )
         else:
             follow_training(plan.config, learner, plan.run_dir, resume=plan)
         return
@@ -234,7 +264,7 @@ def train(
     # Every process checks before they meet: afterwards process 0 creates the folder.
     check_run_dir(run_dir)
     if _join_processes(config.backend, *flags):
-        run_training(config, learner, run_dir, Console())
+        run_training(config, learner, run_dir, Console(), tensorboard=tensorboard)
     else:
         follow_training(config, learner, run_dir)
 
@@ -295,6 +325,7 @@ def evaluate(
         "seed": seed,
         "samples": result.samples,
         "checkpoint": str(path),
+        "provenance": provenance.provenance(),
     })
     try:
         refuse_if_training(path.parent, "eval.json is not written into it")
@@ -365,6 +396,23 @@ def viz_entropies(
 
     written = plots.draw_entropies(skillset, out or path.parent / "entropies.png", seed)
     console.print(f"wrote {written}", markup=False, highlight=False, soft_wrap=True)
+
+
+@viz_app.command("curves")
+def viz_curves(
+    runs: Annotated[
+        list[Path],
+        typer.Argument(help="Run folders, or folders of seed-N/ runs (a line each: mean ± std)."),
+    ],
+    out: Annotated[
+        Path | None, typer.Option(help="PNG to write; default: curves.png in the first folder.")
+    ] = None,
+) -> None:
+    """Draw quick nats against updates and against skills executed, as the paper's figure 5."""
+    from opeb_cli import curves
+
+    written = curves.draw_curves(runs, out or runs[0] / "curves.png")
+    Console().print(f"wrote {written}", markup=False, highlight=False, soft_wrap=True)
 
 
 @app.command()
@@ -451,51 +499,32 @@ def report(
 
 
 @presets_app.command("list")
-def presets_list() -> None:
+def presets_list(
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON list.")] = False,
+) -> None:
     """Name, environment, estimator, policy size, budget and description of every preset."""
-    table = Table("name", "environment", "estimator", "|theta|", "budget", "description")
-    for name in presets.names():
-        try:
-            config = resolve_config(None, name, None, [], None, None)
-        except ConfigError as error:  # e.g. a gym: preset without Gymnasium installed
-            raw = presets.load(name)
-            row = (str(raw.get("env", "")), str(raw.get("estimator", "")), "?", "")
-            table.add_row(name, *row, f"unavailable here: {error}")
-            continue
-        env = environments.get_environment(config.env)
-        n_theta = count_parameters(policy_sizes_of(config, env))
-        budget = f"{config.budget.updates} updates"
-        if config.budget.seconds is not None:
-            budget += f" / {config.budget.seconds:g} s"
-        table.add_row(name, config.env, config.estimator, str(n_theta), budget, config.description)
-    Console().print(table)
+    from opeb_cli import listing
+
+    listing.print_rows(listing.preset_rows(), listing.PRESET_COLUMNS, as_json, Console())
 
 
 @presets_app.command("show")
 def presets_show(name: Annotated[str, typer.Argument(help="Preset name.")]) -> None:
-    """The full config a preset resolves to, over the defaults, as YAML."""
+    """The full config a preset resolves to, over the defaults, as YAML with each key's meaning."""
+    from opeb_cli import listing
+
     config = resolve_config(None, name, None, [], None, None)
-    typer.echo(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False), nl=False)
+    typer.echo(listing.commented_yaml(config), nl=False)
 
 
 @envs_app.command("list")
-def envs_list() -> None:
+def envs_list(
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON list.")] = False,
+) -> None:
     """Name, source, sizes and description of every environment (built-in, plug-in, Gymnasium)."""
-    table = Table("name", "source", "obs_dim", "action_dim", "skill_dim", "description")
-    for row in environments.listing():
-        if row.name.startswith("gym:"):
-            sizes = ("-", "-", "-")
-            about = "a Gymnasium task with Box spaces; options n, skill_dim, seed, action_noise"
-        else:
-            try:
-                env = environments.get_environment(row.name)
-            except environments.UnknownEnvironmentError as error:
-                table.add_row(row.name, row.source, "?", "?", "?", f"cannot load: {error}")
-                continue
-            sizes = (str(env.obs_dim), str(env.action_dim), str(env.skill_dim))
-            about = env.description
-        table.add_row(row.name, row.source, *sizes, about)
-    Console().print(table)
+    from opeb_cli import listing
+
+    listing.print_rows(listing.env_rows(), listing.ENV_COLUMNS, as_json, Console())
 
 
 @envs_app.command("check")

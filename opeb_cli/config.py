@@ -125,7 +125,9 @@ class PolicyConfig(_Section):
     hidden: list[Width] = Field(
         [32], description="Hidden widths of the skill-conditioned policy pi."
     )
-    activation: Literal["tanh", "relu", "elu"] = "tanh"
+    activation: Literal["tanh", "relu", "elu"] = Field(
+        "tanh", description="Hidden-layer activation of the policy."
+    )
     init_scale: float = Field(
         0.1,
         gt=0,
@@ -178,7 +180,9 @@ class RewardConfig(_Section):
     hidden: list[Width] = Field(
         [64, 64], description="Hidden widths of p_eta, p_alpha, q_phi, Q_KL."
     )
-    activation: Literal["tanh", "relu", "elu"] = "elu"
+    activation: Literal["tanh", "relu", "elu"] = Field(
+        "elu", description="Hidden-layer activation of the reward functions' networks."
+    )
     batch: int = Field(
         128,
         ge=1,

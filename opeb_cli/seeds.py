@@ -40,6 +40,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -242,6 +243,7 @@ def train_seeds(
     sets: list[str],
     out: Path | None,
     console: Console,
+    child_flags: Sequence[str] = (),
 ) -> None:
     """``opeb train --seeds``: check everything, write ``RUN``'s files, train every seed."""
     import backends
@@ -255,7 +257,7 @@ def train_seeds(
     backends.get_backend(config.backend).check()
     _refuse_distributed_environment(config.backend)
     run = out if out is not None else default_run_dir(config)
-    trust = _trust_args(config.env)
+    trust = [*_trust_args(config.env), *child_flags]
     with make_run_dir(run, config):  # RUN/config.yaml is the shared config; one parent per RUN
         manifest = {"format": FORMAT, "version": VERSION, "seeds": seeds}
         (run / MANIFEST).write_text(json.dumps(manifest) + "\n", "utf-8")
@@ -342,6 +344,7 @@ def resume_seeds(
     config_file: Path | None,
     out: Path | None,
     console: Console,
+    child_flags: Sequence[str] = (),
 ) -> None:
     """``opeb train --resume RUN`` on a multi-seed folder: resume or start every unfinished seed."""
     from opeb_cli.algos import check_backend
@@ -382,7 +385,7 @@ def resume_seeds(
                 "be the same run; only budget.*, logging.* and the backend may change"
             )
     check_backend(updated)
-    trust = _trust_args(updated.env)
+    trust = [*_trust_args(updated.env), *child_flags]  # passed to every seed's opeb train
     jobs: list[Job] = []
     complete: list[int] = []
     leftovers: list[Path] = []

@@ -3,9 +3,10 @@
 A run folder holds ``config.yaml`` (the resolved config), ``metrics.jsonl`` (one JSON object per
 record, non-finite numbers as ``null``), ``run.ckpt`` (the latest checkpoint) and the ones before
 it in ``checkpoints/`` (:mod:`opeb_cli.history`). On a terminal a progress bar shows the updates
-done and a few key metrics; otherwise each record prints one plain line. The first Ctrl-C asks
-the backend to stop after the current update and write its checkpoint, then exits with code 130;
-a second one aborts at once, keeping the last checkpoint. A run resumed from a checkpoint
+done and a few key metrics; otherwise each record prints one plain line. The first Ctrl-C or
+SIGTERM asks the backend to stop after the current update and write its checkpoint, then exits
+with code 130 or 143 (:mod:`opeb_cli.signals`); a second one aborts at once, keeping the last
+checkpoint. A run resumed from a checkpoint
 (:mod:`opeb_cli.resume`) continues in its own folder and appends to its ``metrics.jsonl``. In a
 run of several processes (:mod:`opeb_cli.distributed`) process 0 alone writes; the others train
 with :class:`FollowerHooks`, which write nothing.
@@ -18,7 +19,6 @@ import json
 import math
 import os
 import re
-import signal
 import threading
 import time
 from contextlib import nullcontext
@@ -29,12 +29,13 @@ from typing import IO, Any
 import numpy as np
 import yaml
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import Progress
 
 from backends.protocol import Backend
-from opeb_cli import history, run_lock
+from opeb_cli import history, provenance, run_lock, signals
 from opeb_cli.checkpoint import Checkpoint, save_checkpoint
 from opeb_cli.config import Config
+from opeb_cli.progress import COMPILING, TRAINING, TrainingProgress, compact_metrics
 from opeb_cli.resolve import ConfigError
 from opeb_cli.resume import ResumePlan, file_fingerprint, prepare_run_dir
 
@@ -56,7 +57,11 @@ class RunDirError(ValueError):
 
 
 class TrainingInterrupted(Exception):
-    """Ctrl-C ended training (exit code 130); what was saved has been printed."""
+    """Ctrl-C (exit code 130) or SIGTERM (143) ended training; what was saved has been printed."""
+
+    def __init__(self, exit_code: int = 130) -> None:
+        super().__init__(exit_code)
+        self.exit_code = exit_code
 
 
 class TrainingFailed(RuntimeError):
@@ -202,7 +207,7 @@ class RunHooks:
         self._progress = progress
         self._task = (
             progress.add_task(
-                "training",
+                COMPILING,
                 total=config.budget.updates,
                 completed=self.written_updates or 0,
                 metrics="",
@@ -211,20 +216,29 @@ class RunHooks:
             else None
         )
         self._latest: dict[str, float] = {}
+        self._updates_done = self.written_updates or 0
         self._started = time.monotonic()
         self._seconds_before = 0.0 if resumed is None else float(resumed.get("train_seconds", 0))
+        self.provenance = provenance.provenance()
+        self.tensorboard: Any = None  # a tb_log.TensorBoardLog with --tensorboard
 
     def record(self, metrics: dict[str, Any]) -> None:
         row = jsonable(metrics)
         self._metrics.write(json.dumps(row, allow_nan=False) + "\n")
         self._metrics.flush()
+        if self.tensorboard is not None:
+            self.tensorboard.record(row)
         self._latest.update(
             {key: row[key] for key in KEY_METRICS if isinstance(row.get(key), int | float)}
         )
         shown = "  ".join(f"{key} {value:.4g}" for key, value in self._latest.items())
         done = row.get("updates", 0)
         if self._progress is not None and self._task is not None:
-            self._progress.update(self._task, completed=done, metrics=shown)
+            # should_stop, called after this record, counts update `done` itself.
+            self._updates_done = max(self._updates_done, int(done) - 1)
+            self._progress.update(self._task, completed=done, description=TRAINING, metrics=shown)
+            if isinstance(self._progress, TrainingProgress):
+                self._progress.show_metrics(compact_metrics(self._latest))
         else:
             elapsed = time.monotonic() - self._started
             self.console.print(
@@ -271,6 +285,12 @@ class RunHooks:
         return {"quick_nats": result.nats, "quick_stderr": result.stderr}
 
     def should_stop(self) -> bool:
+        """Called after every update: advances the bar, then checks the time budget."""
+        if self._progress is not None and self._task is not None:
+            self._updates_done += 1
+            self._progress.update(
+                self._task, completed=self._updates_done, description=TRAINING
+            )
         seconds = self.config.budget.seconds
         if self.stop_reason is None and seconds is not None:
             if self._seconds_before + time.monotonic() - self._started >= seconds:
@@ -278,13 +298,13 @@ class RunHooks:
         return self.stop_reason is not None
 
     def interrupt(self, signum: int, frame: Any) -> None:
-        """SIGINT handler: the first asks to stop and checkpoint, the second aborts."""
-        if self.stop_reason == "Ctrl-C":
+        """SIGINT and SIGTERM handler: the first asks to stop and checkpoint, the second aborts."""
+        if signals.exit_code_of(self.stop_reason) is not None:
             raise KeyboardInterrupt
-        self.stop_reason = "Ctrl-C"
+        self.stop_reason = reason = signals.reason_of(signum)
         self.console.print(
-            "Ctrl-C: stopping after this update and writing the checkpoint "
-            "(press Ctrl-C again to abort without it)"
+            f"{reason}: stopping after this update and writing the checkpoint "
+            f"(press Ctrl-C again to abort without it)"
         )
 
     def _meta(self, counters: dict[str, Any]) -> dict[str, Any]:
@@ -296,6 +316,7 @@ class RunHooks:
             "algo": config.algo,
             "estimator": config.estimator,
             "counters": jsonable(counters),
+            "provenance": self.provenance,
         }
 
 
@@ -320,11 +341,11 @@ class FollowerHooks:
         return False
 
     def interrupt(self, signum: int, frame: Any) -> None:
-        """SIGINT (``torchrun`` passes Ctrl-C to every process): wait for process 0's decision;
-        a second one aborts."""
-        if self.stop_reason == "Ctrl-C":
+        """SIGINT or SIGTERM (``torchrun`` and schedulers signal every process): wait for process
+        0's decision; a second one aborts."""
+        if signals.exit_code_of(self.stop_reason) is not None:
             raise KeyboardInterrupt
-        self.stop_reason = "Ctrl-C"
+        self.stop_reason = signals.reason_of(signum)
 
 
 def follow_training(
@@ -337,19 +358,19 @@ def follow_training(
     """
     hooks = FollowerHooks(config)
     in_main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, hooks.interrupt) if in_main_thread else None
+    previous = signals.install(hooks.interrupt) if in_main_thread else None
     try:
         if resume is None:
             backend.train(config, hooks)
         else:
             backend.train(config, hooks, resume=resume.state)
     except KeyboardInterrupt:
-        raise TrainingInterrupted from None
+        raise TrainingInterrupted(signals.exit_code_of(hooks.stop_reason) or 130) from None
     finally:
-        if in_main_thread:
-            signal.signal(signal.SIGINT, previous or signal.SIG_DFL)
-    if hooks.stop_reason == "Ctrl-C":
-        raise TrainingInterrupted
+        signals.restore(previous)
+    code = signals.exit_code_of(hooks.stop_reason)
+    if code is not None:
+        raise TrainingInterrupted(code)
 
 
 def run_training(
@@ -358,6 +379,7 @@ def run_training(
     out_dir: Path,
     console: Console,
     resume: ResumePlan | None = None,
+    tensorboard: bool = False,
 ) -> Path:
     """Train ``config`` with ``backend`` into ``out_dir`` (or continue ``resume`` in its folder).
 
@@ -365,6 +387,7 @@ def run_training(
     the checkpoint is; a non-finite value raises ``FloatingPointError`` and a checkpoint that
     cannot be written :class:`TrainingFailed`, both naming the last good checkpoint. In a run of
     several processes this is process 0's part; the others run :func:`follow_training`.
+    ``tensorboard``: also write the records as TensorBoard event files (:mod:`opeb_cli.tb_log`).
     """
     budget = f"{config.budget.updates} updates"
     if config.budget.seconds is not None:
@@ -389,7 +412,7 @@ def run_training(
             _say(console, f"  {note}")
     with lock:
         try:
-            return _train_in(config, backend, out_dir, console, resume)
+            return _train_in(config, backend, out_dir, console, resume, tensorboard)
         except BaseException:
             if resume is None and not (out_dir / CHECKPOINT_NAME).exists():
                 _remove_run_dir(out_dir)  # nothing to resume from: leave no half-made folder
@@ -419,27 +442,22 @@ def _train_in(
     out_dir: Path,
     console: Console,
     resume: ResumePlan | None,
+    tensorboard: bool,
 ) -> Path:
     """The training itself, in a folder that is ready and locked (see :func:`run_training`)."""
-    progress = (
-        Progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            TextColumn("{task.fields[metrics]}"),
-            console=console,
-        )
-        if console.is_terminal
-        else None
-    )
+    progress = TrainingProgress(console) if console.is_terminal else None
     again = f"continue with: opeb train --resume {out_dir}"
     in_main_thread = threading.current_thread() is threading.main_thread()
     with (out_dir / "metrics.jsonl").open("a", encoding="utf-8") as metrics:
         hooks = RunHooks(
             config, out_dir, metrics, console, progress, None if resume is None else resume.counters
         )
-        previous = signal.signal(signal.SIGINT, hooks.interrupt) if in_main_thread else None
+        provenance.write_run_json(out_dir, hooks.provenance, resumed=resume is not None)
+        if tensorboard:
+            from opeb_cli.tb_log import TensorBoardLog
+
+            hooks.tensorboard = TensorBoardLog(out_dir, config.model_dump(mode="json"))
+        previous = signals.install(hooks.interrupt) if in_main_thread else None
         try:
             with progress if progress is not None else nullcontext():
                 if resume is None:
@@ -447,13 +465,14 @@ def _train_in(
                 else:
                     counters = backend.train(config, hooks, resume=resume.state)
         except KeyboardInterrupt:
-            _say(console, f"aborted by a second Ctrl-C: {hooks.last_good()}; {again}")
-            raise TrainingInterrupted from None
+            _say(console, f"aborted by a second signal: {hooks.last_good()}; {again}")
+            raise TrainingInterrupted(signals.exit_code_of(hooks.stop_reason) or 130) from None
         except FloatingPointError as error:
             raise error.__class__(f"{error}; {hooks.last_good()}") from None
         finally:
-            if in_main_thread:
-                signal.signal(signal.SIGINT, previous or signal.SIG_DFL)
+            signals.restore(previous)
+            if hooks.tensorboard is not None:
+                hooks.tensorboard.close()
     if not hooks.checkpoint_path.exists():
         raise RuntimeError(f"backend {backend.name!r} finished without writing a checkpoint")
     if hooks.stop_reason is not None:
@@ -467,9 +486,10 @@ def _train_in(
         highlight=False,
     )
     _say(console, f"checkpoint: {hooks.checkpoint_path}")
-    if hooks.stop_reason == "Ctrl-C":
-        _say(console, f"interrupted by Ctrl-C; {again}")
-        raise TrainingInterrupted
+    code = signals.exit_code_of(hooks.stop_reason)
+    if code is not None:
+        _say(console, f"interrupted by {hooks.stop_reason}; {again}")
+        raise TrainingInterrupted(code)
     return hooks.checkpoint_path
 
 
