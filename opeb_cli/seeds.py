@@ -83,7 +83,7 @@ MAX_SEED = 2**32 - 1
 SEED_FOLDER = re.compile(r"seed-(0|[1-9][0-9]*)")
 SHOWN = ("reward", "log_q", "kl_replay", "quick_nats")
 # What a seed folder that never wrote a checkpoint may hold and still be trained from the start.
-UNSTARTED = {"config.yaml", "metrics.jsonl", run_lock.LOCK_NAME}
+UNSTARTED = {"config.yaml", "metrics.jsonl", "run.json", run_lock.LOCK_NAME}
 POLL_SECONDS = 0.2
 
 

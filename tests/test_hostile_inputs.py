@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import subprocess
 import sys
 import textwrap
@@ -272,21 +271,33 @@ def test_duplicate_yaml_keys_are_refused(runner, workdir) -> None:
 # --- 5. bounded work for any input --------------------------------------------------------
 
 
-def run_cli(args: list[str], cwd: Path, env: dict[str, str] | None = None) -> tuple:
+# Runs one opeb command as its only child and reports that child's own resource use.
+_MEASURE = """
+import json, resource, subprocess, sys
+done = subprocess.run([sys.executable, "-m", "opeb_cli", *sys.argv[2:]], capture_output=True)
+use = resource.getrusage(resource.RUSAGE_CHILDREN)
+sys.stdout.buffer.write(done.stdout)
+sys.stderr.buffer.write(done.stderr)
+with open(sys.argv[1], "w") as out:
+    json.dump({"cpu": use.ru_utime + use.ru_stime, "kib": use.ru_maxrss}, out)
+sys.exit(done.returncode)
+"""
+
+
+def run_cli(args: list[str], cwd: Path) -> tuple:
     """Run ``opeb`` in a child; return it, its CPU seconds and its peak memory in MiB.
 
     CPU seconds, not wall seconds: the time the command itself took, whatever else the machine
-    (another test worker) is doing. Peak memory is the largest child's so far; this file's
-    earlier children are all small.
+    (another test worker) is doing. Both are the command's own, measured by a parent that has
+    no other child.
     """
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    usage = cwd / "usage.json"
     done = subprocess.run(
-        [sys.executable, "-m", "opeb_cli", *args], cwd=cwd, capture_output=True, text=True,
-        timeout=60, env={**os.environ, **(env or {})},
+        [sys.executable, "-c", _MEASURE, str(usage), *args], cwd=cwd, capture_output=True,
+        text=True, timeout=60,
     )
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    seconds = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return done, seconds, after.ru_maxrss / 1024
+    measured = json.loads(usage.read_text())
+    return done, measured["cpu"], measured["kib"] / 1024
 
 
 def assert_one_line_child(done, *expected: str) -> None:
