@@ -128,19 +128,7 @@ def plan_resume(
         for key, value in (("env", env), ("seed", seed), ("backend", backend))
         if value is not None
     }
-    merged = deep_merge(deep_merge(old.model_dump(mode="json"), parse_sets(sets)), flags)
-    try:
-        config = Config.model_validate(merged)
-    except ValidationError as error:
-        raise ConfigError(describe_validation_error(error)) from None
-    for key, before, after in changed_keys(
-        old.model_dump(mode="json"), config.model_dump(mode="json")
-    ):
-        if key.split(".")[0] not in RESUMABLE:
-            raise ConfigError(
-                f"--resume cannot change {key!r} ({before!r} -> {after!r}): it would no longer "
-                "be the same run; only budget.*, logging.* and the backend may change"
-            )
+    config = resumed_config(old, sets, flags)
     counters = checkpoint.counters
     done = int(counters.get("updates", 0))
     if config.budget.updates <= done:
@@ -170,6 +158,25 @@ def file_fingerprint(path: Path) -> tuple[int, int, int] | None:
     except OSError:
         return None
     return info.st_ino, info.st_size, info.st_mtime_ns
+
+
+def resumed_config(old: Config, sets: list[str], flags: dict[str, Any]) -> Config:
+    """``old`` with the ``--set`` values and flags of a resume; :class:`ConfigError` if they
+    change anything but ``budget.*``, ``logging.*`` and the backend."""
+    merged = deep_merge(deep_merge(old.model_dump(mode="json"), parse_sets(sets)), flags)
+    try:
+        config = Config.model_validate(merged)
+    except ValidationError as error:
+        raise ConfigError(describe_validation_error(error)) from None
+    for key, before, after in changed_keys(
+        old.model_dump(mode="json"), config.model_dump(mode="json")
+    ):
+        if key.split(".")[0] not in RESUMABLE:
+            raise ConfigError(
+                f"--resume cannot change {key!r} ({before!r} -> {after!r}): it would no longer "
+                "be the same run; only budget.*, logging.* and the backend may change"
+            )
+    return config
 
 
 def changed_keys(old: Any, new: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:

@@ -63,7 +63,7 @@ from opeb_cli.resolve import (
     parse_sets,
     read_config_file,
 )
-from opeb_cli.resume import RESUMABLE, changed_keys, write_atomically
+from opeb_cli.resume import resumed_config, write_atomically
 from opeb_cli.training import (
     CHECKPOINT_NAME,
     RunDirError,
@@ -370,20 +370,7 @@ def resume_seeds(
         )
     if env is not None and env != shared.env:
         raise ConfigError(f"--env {env}: the seeds of {str(run)!r} train {shared.env!r}")
-    flags = {"backend": backend} if backend is not None else {}
-    merged = deep_merge(deep_merge(shared.model_dump(mode="json"), parse_sets(sets)), flags)
-    try:
-        updated = Config.model_validate(merged)
-    except ValidationError as error:
-        raise ConfigError(describe_validation_error(error)) from None
-    for key, before, after in changed_keys(
-        shared.model_dump(mode="json"), updated.model_dump(mode="json")
-    ):
-        if key.split(".")[0] not in RESUMABLE:
-            raise ConfigError(
-                f"--resume cannot change {key!r} ({before!r} -> {after!r}): it would no longer "
-                "be the same run; only budget.*, logging.* and the backend may change"
-            )
+    updated = resumed_config(shared, sets, {"backend": backend} if backend is not None else {})
     check_backend(updated)
     trust = [*_trust_args(updated.env), *child_flags]  # passed to every seed's opeb train
     jobs: list[Job] = []
