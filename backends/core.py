@@ -161,6 +161,61 @@ def pixel_encoder_apply(
     return spatial_soft_argmax(h, rows, cols, detach)
 
 
+def keypoint_features(
+    maps: Array, rows: int, cols: int, detach: Callable[[Array], Array] = _identity
+) -> Array:
+    """Feature maps ``[batch, rows * cols, K]`` to keypoints and their peaks ``[batch, 3K]``.
+
+    The K x-coordinates and K y-coordinates of :func:`spatial_soft_argmax`, then each map's
+    peak value (its maximum over the pixels): where a feature is, and how strongly it is there,
+    so a map can tell an object that is present from one that is not.
+    """
+    xp = array_namespace(maps)
+    peaks = xp.max(maps, axis=1)
+    return xp.concat([spatial_soft_argmax(maps, rows, cols, detach), peaks], axis=-1)
+
+
+def keypoint_encoder_apply(
+    params: MLPParams,
+    x: Array,
+    image_shape: Sequence[int],
+    detach: Callable[[Array], Array] = _identity,
+) -> Array:
+    """Flat images ``[batch, rows * cols * channels]`` to keypoints and peaks ``[batch, 3K]``.
+
+    Convolutions with zero ('same') padding, ReLU between them and none after the last: a layer
+    whose weight is ``[3, 3, in, out]`` is a 3x3 convolution (a cross-correlation, as ``conv2d``
+    computes), one whose weight is ``[in, out]`` a 1x1 convolution. The last layer's K maps go
+    to :func:`keypoint_features`. Unlike :func:`pixel_encoder_apply`, a 3x3 layer sees each
+    pixel's neighbours, so it can set a sprite apart from a background of similar colours.
+    """
+    xp = array_namespace(x)
+    rows, cols, channels = (int(n) for n in image_shape)
+    h = xp.reshape(x, (x.shape[0], rows, cols, channels))
+    for index, (weight, bias) in enumerate(params):
+        if weight.ndim == 4:
+            h = _patches3x3(xp, h)
+            weight = xp.reshape(weight, (9 * weight.shape[2], weight.shape[3]))
+        h = h @ weight + bias
+        if index < len(params) - 1:
+            h = xp.maximum(h, 0.0)
+    maps = xp.reshape(h, (h.shape[0], rows * cols, h.shape[-1]))
+    return keypoint_features(maps, rows, cols, detach)
+
+
+def _patches3x3(xp: Any, h: Array) -> Array:
+    """Each pixel's 3x3 neighbourhood ``[batch, rows, cols, 9 C]`` (row offset, column offset,
+    channel), zero outside the image."""
+    batch, rows, cols, channels = h.shape
+    where = device(h)
+    zero_row = xp.zeros((batch, 1, cols, channels), dtype=h.dtype, device=where)
+    h = xp.concat([zero_row, h, zero_row], axis=1)
+    zero_col = xp.zeros((batch, rows + 2, 1, channels), dtype=h.dtype, device=where)
+    h = xp.concat([zero_col, h, zero_col], axis=2)
+    shifted = [h[:, dy : dy + rows, dx : dx + cols, :] for dy in range(3) for dx in range(3)]
+    return xp.concat(shifted, axis=-1)
+
+
 def gaussian_head(out: Array) -> tuple[Array, Array]:
     """Split a network output into a mean and a clipped log std (halves of the last axis)."""
     xp = array_namespace(out)

@@ -211,7 +211,7 @@ def _join_processes(
 @app.command("eval")
 def evaluate(
     checkpoint: Annotated[Path, typer.Argument(help="run.ckpt, or the run folder holding it.")],
-    samples: Annotated[int, typer.Option(min=20, help="Fresh skills to score.")] = 50000,
+    samples: Annotated[int, typer.Option(help="Fresh skills to score (at least 20).")] = 50000,
     seed: Annotated[int, typer.Option(help="Evaluation seed (independent of training).")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
     dump: Annotated[Path | None, typer.Option(help="Also write the samples to this .npz.")] = None,
@@ -219,13 +219,26 @@ def evaluate(
         str | None,
         typer.Option(help="jax or torch: fits the posterior; default: the one that trained."),
     ] = None,
+    fit: Annotated[
+        str, typer.Option(help="The posterior fit: default, or legacy (8,000 fixed steps).")
+    ] = "default",
 ) -> None:
     """Measure I^V(Z; S_n) in nats with a fresh posterior (docs/evaluation.md); writes eval.json."""
-    from opeb_cli import evaluation
+    from opeb_cli import eval_limits, evaluation, posterior_fit
+    from opeb_cli.eval_progress import reporter
 
     ckpt, skillset, path = _open_skillset(checkpoint)
+    try:  # refused before any rollout, so that no result is lost
+        settings = posterior_fit.get_fit(fit, skillset.env.image_shape is not None)
+        eval_limits.check_sample_count(skillset.env, samples)
+        if dump is not None:
+            eval_limits.check_dump_path(dump)
+    except ValueError as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(2) from None
     backend = backend or ckpt.meta.get("backend") or "jax"
-    result = evaluation.evaluate_skillset(skillset, samples, seed, backend=backend)
+    with reporter(Console(stderr=True)) as progress:
+        result, data = evaluation.evaluate(skillset, samples, seed, backend, settings, progress)
     counters = ckpt.counters
     report = jsonable({
         "nats": result.nats,
@@ -243,17 +256,32 @@ def evaluate(
         "seed": seed,
         "samples": result.samples,
         "checkpoint": str(path),
+        "fit": result.fit,
+        "fit_steps": result.fit_steps,
+        "best_step": result.best_step,
     })
     try:
         (path.parent / "eval.json").write_text(json.dumps(report, indent=2) + "\n", "utf-8")
     except OSError as error:
         typer.echo(f"note: eval.json not written ({error.strerror})", err=True)
-    if dump is not None:
-        # The same seed draws the same skills and noise: these are the samples just scored.
-        evaluation.write_samples(dump, evaluation.collect_samples(skillset, samples, seed))
+    console = Console()
     if as_json:
         typer.echo(json.dumps(report))
-        return
+    else:
+        console.print(_eval_table(path, result, report, backend))
+    if dump is not None:  # after the result is out: a failed dump loses nothing else
+        try:
+            evaluation.write_samples(dump, data)
+        except OSError as error:
+            reason = error.strerror or error
+            typer.echo(f"error: samples not written to {dump} ({reason})", err=True)
+            raise typer.Exit(1) from None
+        if not as_json:
+            console.print(f"samples: {dump}", markup=False, highlight=False, soft_wrap=True)
+
+
+def _eval_table(path: Path, result: Any, report: dict[str, Any], backend: str) -> Table:
+    """The table ``opeb eval`` prints."""
     table = Table(title=f"I^V(Z; S_n) of {path}", show_header=False)
     rows = [
         ("I^V (nats)", f"{result.nats:.3f} ± {result.stderr:.3f}"),
@@ -265,15 +293,13 @@ def evaluate(
         ("training wall time", _seconds(report["train_seconds"])),
         ("backend, devices", f"{report['backend']}, {report['devices'] or 'unknown'}"),
         ("posterior fitted with", backend),
+        ("posterior fit", _fit_words(result)),
         ("environment", report["env"]),
-        ("evaluation seed, samples", f"{seed}, {result.samples:,}"),
+        ("evaluation seed, samples", f"{report['seed']}, {result.samples:,}"),
     ]
     for name, value in rows:
         table.add_row(name, value)
-    console = Console()
-    console.print(table)
-    if dump is not None:
-        console.print(f"samples: {dump}", markup=False, highlight=False, soft_wrap=True)
+    return table
 
 
 @viz_app.command("entropies")
@@ -471,6 +497,11 @@ def _open_skillset(path: Path) -> tuple[Checkpoint, Skillset, Path]:
     except ValidationError as error:
         raise CheckpointError(f"{str(file)!r}: {describe_validation_error(error)}") from None
     return checkpoint, skillset, file
+
+
+def _fit_words(result: Any) -> str:
+    name = result.fit.get("name", "unknown")
+    return f"{name}: {result.fit_steps:,} steps, kept step {result.best_step:,}"
 
 
 def _number(value: Any) -> str:

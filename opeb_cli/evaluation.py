@@ -6,10 +6,13 @@ diagonal-Gaussian posterior ``q(z | s_n)`` on the 70% (keeping the parameters th
 the 10%), and report ``I^V = H(Z) + mean log q(z | s_n)`` on the held-out 20%. Nothing of the
 learner's own reward functions is used, so no method grades itself.
 
-The posterior fit itself (network, initial weights, minibatches, step sizes, keep-the-best loop)
-is framework-neutral, in :mod:`opeb_cli.posterior_fit`; only its Adam steps run in the backend
-named in ``score_samples`` (``backends.<name>.posterior``, imported only then), so importing this
-module (and ``opeb --help``) needs neither JAX nor torch, and both backends give the same nats.
+The posterior fit itself (its settings, network, initial weights, minibatches, step sizes,
+keep-the-best loop and early stop) is framework-neutral, in :mod:`opeb_cli.posterior_fit`; only
+its optimiser steps run in the backend named in ``score_samples`` (``backends.<name>.posterior``,
+imported only then), so importing this module (and ``opeb --help``) needs neither JAX nor torch,
+and both backends give the same nats. Rollouts and scoring go in chunks, so the memory an
+evaluation takes grows with the samples it keeps, not with the trajectories (:mod:`eval_limits`
+bounds the count before anything runs).
 """
 
 from __future__ import annotations
@@ -23,13 +26,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from environments import Environment
+from opeb_cli import posterior_fit
+from opeb_cli.posterior_fit import FitSettings
 
-BATCH = 512
-EVAL_EVERY = 200
-FIT_STEPS = 8000
-QUICK_FIT_STEPS = 2000
-QUICK_BATCH = 512
+ROLLOUT_CHUNK = 4096  # skills executed at once: bounds the rollout's memory, fixes the streams
+SCORE_CHUNK = 8192  # held-out samples scored at once
 SPLIT = (0.7, 0.1, 0.2)
+MIN_SAMPLES = 20  # the fewest the 70/10/20 split takes (14 / 2 / 4)
 STREAM_TAG = 0x0E7A1  # keeps the protocol's NumPy streams apart from any training generator
 
 
@@ -42,6 +45,13 @@ class SkillsetLike(Protocol):
     def sample_skills(self, rng: np.random.Generator, n: int) -> np.ndarray: ...
 
     def actions(self, z: np.ndarray) -> np.ndarray: ...
+
+
+class Progress(Protocol):
+    """Told how far each phase is: ``rollout`` (skills executed), ``fit`` (steps taken, of the
+    most the fit takes; ``detail`` the best validation score so far) and ``score``."""
+
+    def __call__(self, phase: str, done: int, total: int, detail: str = "") -> None: ...
 
 
 @dataclass
@@ -63,7 +73,9 @@ class EvalResult:
     ``stderr`` is the standard error of ``nats`` over the held-out samples, ``exp_nats`` the
     effective number of distinguishable skills, ``h_z = d log l`` and ``h_z_given_sn`` the
     estimate ``-mean log q(z | s_n)``. ``samples`` counts all executed skills (all splits).
-    ``test_index`` and ``test_log_q`` (per held-out sample) are kept for dumping.
+    ``fit_steps`` is the number of steps the fit took, ``best_step`` the one whose parameters it
+    kept, ``fit`` its settings (:class:`opeb_cli.posterior_fit.FitSettings`). ``test_index`` and
+    ``test_log_q`` (per held-out sample) are kept for dumping.
     """
 
     nats: float
@@ -75,18 +87,37 @@ class EvalResult:
     seed: int
     fit_steps: int
     best_step: int
+    fit: dict[str, Any] = field(default_factory=dict)
     test_index: np.ndarray | None = field(default=None, repr=False)
     test_log_q: np.ndarray | None = field(default=None, repr=False)
 
-    def summary(self) -> dict[str, float | int]:
-        """The scalar fields, ready for JSON."""
+    def summary(self) -> dict[str, Any]:
+        """The plain fields (numbers, the fit's settings), ready for JSON."""
         return {k: v for k, v in asdict(self).items() if not isinstance(v, np.ndarray | None)}
 
 
-def collect_samples(skillset: SkillsetLike, n: int, seed: int) -> Samples:
-    """Draw ``n`` fresh skills, execute each greedily once in the real environment."""
+def collect_samples(
+    skillset: SkillsetLike, n: int, seed: int, progress: Progress | None = None
+) -> Samples:
+    """Draw ``n`` fresh skills, execute each greedily once in the real environment.
+
+    The skills are drawn at once; they are executed ``ROLLOUT_CHUNK`` at a time (each chunk's
+    environment noise drawn in turn from the same generator) into arrays allocated once, so the
+    rollouts' trajectories never exist for more than one chunk.
+    """
     rng = np.random.default_rng([STREAM_TAG, seed, 0])
-    return execute_skills(skillset, skillset.sample_skills(rng, n), rng)
+    env = skillset.env
+    z = np.asarray(skillset.sample_skills(rng, n), dtype=np.float32)
+    a = np.empty((n, env.action_dim), np.float32)
+    s_n = np.empty((n, env.obs_dim), np.float32)
+    truth = np.empty((n, env.truth_dim), np.float32)
+    for start in range(0, n, ROLLOUT_CHUNK):
+        part = execute_skills(skillset, z[start : start + ROLLOUT_CHUNK], rng)
+        stop = start + len(part.z)
+        a[start:stop], s_n[start:stop], truth[start:stop] = part.a, part.s_n, part.truth
+        if progress is not None:
+            progress("rollout", stop, n)
+    return Samples(z=z, a=a, s_n=s_n, truth=truth, l=float(skillset.side), env=env.name)
 
 
 def execute_skills(skillset: SkillsetLike, z: np.ndarray, rng: np.random.Generator) -> Samples:
@@ -122,33 +153,49 @@ def write_samples(path: str | Path, samples: Samples) -> Path:
     return path
 
 
-def evaluate_skillset(
-    skillset: SkillsetLike, samples: int = 50_000, seed: int = 0, backend: str = "jax"
-) -> EvalResult:
-    """The full protocol: ``samples`` fresh skills, scored with a freshly fitted posterior."""
-    data = collect_samples(skillset, samples, seed)
+def evaluate(
+    skillset: SkillsetLike,
+    samples: int = 50_000,
+    seed: int = 0,
+    backend: str = "jax",
+    fit: str | FitSettings = "default",
+    progress: Progress | None = None,
+) -> tuple[EvalResult, Samples]:
+    """The full protocol: ``samples`` fresh skills, scored with a freshly fitted posterior;
+    returns the result and the samples it scored (gathered once)."""
+    data = collect_samples(skillset, samples, seed, progress)
     env = skillset.env
-    return score_samples(
-        data.z, data.s_n, data.l, env.skill_dim, seed, image_shape=env.image_shape, backend=backend
+    result = score_samples(
+        data.z,
+        data.s_n,
+        data.l,
+        env.skill_dim,
+        seed,
+        fit=fit,
+        image_shape=env.image_shape,
+        backend=backend,
+        progress=progress,
     )
+    return result, data
+
+
+def evaluate_skillset(
+    skillset: SkillsetLike,
+    samples: int = 50_000,
+    seed: int = 0,
+    backend: str = "jax",
+    fit: str | FitSettings = "default",
+) -> EvalResult:
+    """The full protocol's result alone (:func:`evaluate`)."""
+    return evaluate(skillset, samples, seed, backend, fit)[0]
 
 
 def quick_evaluate(
     skillset: SkillsetLike, samples: int, seed: int, backend: str = "jax"
 ) -> EvalResult:
-    """The same protocol with a short posterior fit: a cheap point of a training-time curve."""
-    data = collect_samples(skillset, samples, seed)
-    return score_samples(
-        data.z,
-        data.s_n,
-        data.l,
-        skillset.env.skill_dim,
-        seed,
-        steps=QUICK_FIT_STEPS,
-        batch=QUICK_BATCH,
-        image_shape=skillset.env.image_shape,
-        backend=backend,
-    )
+    """The same protocol and the same fit on fewer samples: a point of a training-time curve,
+    comparable with the final ``opeb eval`` of the same checkpoint."""
+    return evaluate_skillset(skillset, samples, seed, backend)
 
 
 def score_samples(
@@ -158,38 +205,58 @@ def score_samples(
     skill_dim: int,
     seed: int,
     *,
-    steps: int = FIT_STEPS,
-    batch: int = BATCH,
-    eval_every: int = EVAL_EVERY,
+    fit: str | FitSettings = "default",
+    steps: int | None = None,
+    batch: int | None = None,
+    eval_every: int | None = None,
     image_shape: tuple[int, int, int] | None = None,
     backend: str = "jax",
+    progress: Progress | None = None,
 ) -> EvalResult:
     """``I^V = H(Z) + mean log q(z | s_n)`` on the held-out 20% of ``(z, s_n)``.
 
     ``side`` is the skill cube's ``l``; the posterior models ``u = z / l``, so
     ``log q(z | s_n) = log q(u | s_n) - d log l``. The split, the initial weights and the
     minibatches all follow from ``seed``, so a seed gives the same nats on the same backend.
-    ``backend`` names the framework that fits the posterior (``jax`` or ``torch``).
+    ``backend`` names the framework that fits the posterior (``jax`` or ``torch``), ``fit`` the
+    fit's settings (a name of :data:`opeb_cli.posterior_fit.FITS`, or settings); ``steps``
+    (the most steps, and the schedule's length), ``batch`` and ``eval_every`` override them.
     ``image_shape`` (rows, cols, channels) marks ``s_n`` as flattened images: the posterior then
-    reads them through a convolutional encoder with a spatial soft-argmax.
+    reads them through the fit's convolutional encoder.
     """
+    settings = _settings(fit, steps, batch, eval_every, image_shape is not None)
     z, s_n = _check_inputs(z, s_n, side, skill_dim, image_shape)
     train, valid, test = split_indices(len(z), seed)
     mean, std = standardisation(s_n[train])
-    x = (s_n - mean) / std
     u = (z / side).astype(np.float32)
     fitter = _posterior_fitter(backend)
+
+    def standardised(rows: np.ndarray) -> np.ndarray:
+        return (s_n[rows] - mean) / std
+
+    def fit_progress(done: int, total: int, best: float) -> None:
+        # the fit's last call comes after it, with done == total, also when it stopped early
+        if progress is not None and done < total:
+            progress("fit", done, total, f"best validation log q {best:.3f}")
+
     fitted = fitter.fit_posterior(
-        (x[train], u[train]),
-        (x[valid], u[valid]),
+        (standardised(train), u[train]),
+        (standardised(valid), u[valid]),
         seed,
-        steps,
-        batch,
-        eval_every,
+        settings,
         image_shape=image_shape,
+        progress=fit_progress,
     )
+    if progress is not None:
+        detail = f"kept step {fitted.best_step:,} (validation log q {fitted.best_score:.3f})"
+        progress("fit", fitted.steps, fitted.steps, detail)
     h_z = skill_dim * math.log(side)
-    log_q = fitted.log_prob(x[test], u[test]) - h_z
+    log_q = np.empty(len(test), np.float64)
+    for start in range(0, len(test), SCORE_CHUNK):
+        rows = test[start : start + SCORE_CHUNK]
+        log_q[start : start + len(rows)] = fitted.log_prob(standardised(rows), u[rows]) - h_z
+        if progress is not None:
+            progress("score", start + len(rows), len(test))
     per_sample = h_z + log_q
     nats = float(np.mean(per_sample))
     return EvalResult(
@@ -200,11 +267,31 @@ def score_samples(
         h_z_given_sn=float(-np.mean(log_q)),
         samples=len(z),
         seed=seed,
-        fit_steps=steps,
+        fit_steps=fitted.steps,
         best_step=fitted.best_step,
+        fit=settings.summary(),
         test_index=test,
         test_log_q=log_q,
     )
+
+
+def _settings(
+    fit: str | FitSettings,
+    steps: int | None,
+    batch: int | None,
+    eval_every: int | None,
+    images: bool,
+) -> FitSettings:
+    """The named settings with the given overrides (``steps`` also caps ``min_steps``)."""
+    settings = posterior_fit.get_fit(fit, images)
+    changes: dict[str, Any] = {}
+    if steps is not None:
+        changes.update(max_steps=steps, min_steps=min(settings.min_steps, steps))
+    if batch is not None:
+        changes["batch"] = batch
+    if eval_every is not None:
+        changes["eval_every"] = eval_every
+    return settings.replace(**changes) if changes else settings
 
 
 def _check_inputs(
@@ -223,8 +310,10 @@ def _check_inputs(
         )
     if not side > 0:
         raise ValueError(f"the skill side must be positive, got {side}")
-    if len(z) < 20:
-        raise ValueError(f"need at least 20 samples to split 70/10/20, got {len(z)}")
+    if len(z) < MIN_SAMPLES:
+        raise ValueError(
+            f"need at least {MIN_SAMPLES} samples to split 70/10/20, got {len(z)}"
+        )
     return z, s_n
 
 

@@ -52,6 +52,11 @@ def fake_result(samples: int = 100) -> evaluation.EvalResult:
     )
 
 
+def fake_score(z: np.ndarray, *args, **kwargs) -> evaluation.EvalResult:
+    """``evaluation.score_samples`` without a fit: the real rollouts, a made-up result."""
+    return fake_result(len(z))
+
+
 def run_without_jax_or_torch(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     """``opeb ARGS`` in a fresh interpreter where importing jax or torch fails."""
     script = (
@@ -211,7 +216,7 @@ def test_train_refuses_a_run_folder_that_holds_a_run(runner, workdir, fake_backe
 def test_eval_prints_the_table_and_writes_eval_json(
     runner, make_checkpoint, monkeypatch
 ) -> None:
-    monkeypatch.setattr(evaluation, "evaluate_skillset", lambda s, n, seed, backend: fake_result(n))
+    monkeypatch.setattr(evaluation, "score_samples", fake_score)
     path = make_checkpoint()
     result = runner.invoke(app, ["eval", str(path), "--samples", "100"])
     assert result.exit_code == 0, result.output
@@ -222,7 +227,7 @@ def test_eval_prints_the_table_and_writes_eval_json(
 
 
 def test_eval_json_prints_exactly_one_object(runner, make_checkpoint, monkeypatch) -> None:
-    monkeypatch.setattr(evaluation, "evaluate_skillset", lambda s, n, seed, backend: fake_result(n))
+    monkeypatch.setattr(evaluation, "score_samples", fake_score)
     path = make_checkpoint()
     result = runner.invoke(app, ["eval", str(path.parent), "--json", "--seed", "3"])
     assert result.exit_code == 0, result.output
@@ -230,13 +235,13 @@ def test_eval_json_prints_exactly_one_object(runner, make_checkpoint, monkeypatc
     assert set(report) == {
         "nats", "stderr", "exp_nats", "h_z", "h_z_given_sn", "skills_executed",
         "primitive_steps", "train_seconds", "backend", "eval_backend", "devices", "env", "seed",
-        "samples", "checkpoint",
+        "samples", "checkpoint", "fit", "fit_steps", "best_step",
     }
     assert (report["seed"], report["skills_executed"], report["train_seconds"]) == (3, 192, 1.5)
 
 
 def test_eval_dump_writes_the_samples_file(runner, make_checkpoint, monkeypatch, tmp_path) -> None:
-    monkeypatch.setattr(evaluation, "evaluate_skillset", lambda s, n, seed, backend: fake_result(n))
+    monkeypatch.setattr(evaluation, "score_samples", fake_score)
     dump = tmp_path / "samples.npz"
     result = runner.invoke(
         app, ["eval", str(make_checkpoint()), "--samples", "50", "--dump", str(dump), "--json"]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from environments import NonFiniteActionError, get_environment
-from opeb_cli import evaluation
+from opeb_cli import evaluation, posterior_fit
 
 FOUR_ROOMS = get_environment("four-rooms")
 
@@ -116,3 +116,104 @@ def test_split_is_seventy_ten_twenty_and_disjoint() -> None:
 def test_importing_the_module_does_not_import_jax() -> None:
     code = "import sys, opeb_cli.evaluation; sys.exit('jax' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+class ScriptedTrainer:
+    """A trainer whose validation scores are given: what the keep-the-best loop does with them."""
+
+    def __init__(self, scores: list[float]) -> None:
+        self.scores = list(scores)
+        self.steps = 0
+
+    def run(self, indices: np.ndarray, rates: np.ndarray) -> None:
+        self.steps += len(indices)
+
+    def validation_score(self) -> float:
+        return self.scores.pop(0)
+
+    def snapshot(self) -> int:
+        return self.steps
+
+    def log_prob(self, params, x, u):
+        return np.zeros(len(x))
+
+
+def scripted_fit(scores: list[float], **changes) -> posterior_fit.FittedPosterior:
+    settings = posterior_fit.DEFAULT.replace(eval_every=10, **changes)
+    trainer = ScriptedTrainer(scores)
+    data = (np.zeros((50, 2), np.float32), np.zeros((50, 2), np.float32))
+    return posterior_fit.fit(lambda *args: trainer, data, data, 0, settings)
+
+
+def test_the_fit_stops_after_patience_checks_without_a_better_score() -> None:
+    scores = [1.0, 2.0, 3.0, 2.9, 3.0, 2.5, 9.0, 9.0]
+    fitted = scripted_fit(scores, max_steps=80, min_steps=20, patience=3)
+    assert (fitted.steps, fitted.best_step, fitted.best_score) == (60, 30, 3.0)
+    assert fitted.params == 30  # the parameters of the best check, not the last
+
+
+def test_the_fit_does_not_stop_before_its_floor_on_steps() -> None:
+    fitted = scripted_fit([5.0, 1.0, 1.0, 1.0, 1.0, 1.0], max_steps=60, min_steps=50, patience=2)
+    assert (fitted.steps, fitted.best_step) == (50, 10)
+    never = scripted_fit([5.0] + [1.0] * 5, max_steps=60, min_steps=10, patience=0)
+    assert (never.steps, never.best_step) == (60, 10)
+
+
+def test_early_stopping_is_deterministic_for_a_seed_on_both_backends() -> None:
+    # A constant skillset: the validation score stops improving soon, and the fit stops there.
+    samples = evaluation.collect_samples(HandMadeSkillset(side=3.0, spread=0.0), 3_000, seed=2)
+    early = posterior_fit.DEFAULT.replace(
+        max_steps=3000, min_steps=100, eval_every=50, patience=2
+    )
+    results = [
+        evaluation.score_samples(samples.z, samples.s_n, samples.l, 2, seed=2, fit=early,
+                                 backend=backend)
+        for backend in ("jax", "jax", "torch")
+    ]
+    first, again, on_torch = results
+    assert first.summary() == again.summary()
+    assert first.fit_steps < 3000 and first.fit_steps - first.best_step == 2 * 50
+    assert on_torch.fit_steps == first.fit_steps and on_torch.best_step == first.best_step
+    assert first.fit["patience"] == 2 and first.fit["name"] == "default*"
+
+
+def test_the_legacy_fit_is_the_old_fixed_8000_steps() -> None:
+    legacy = posterior_fit.get_fit("legacy")
+    assert (legacy.max_steps, legacy.batch, legacy.patience, legacy.encoder) == (
+        8000, 512, 0, "pointwise"
+    )
+    assert posterior_fit.get_fit("default").max_steps <= legacy.max_steps / 4
+    with pytest.raises(posterior_fit.UnknownFitError, match="legacy"):
+        posterior_fit.get_fit("fastest")
+
+
+def test_rollouts_go_in_chunks_and_report_progress(monkeypatch) -> None:
+    monkeypatch.setattr(evaluation, "ROLLOUT_CHUNK", 64)
+    seen = []
+    skillset = HandMadeSkillset(side=1.0, spread=0.64)
+    samples = evaluation.collect_samples(
+        skillset, 150, seed=4, progress=lambda phase, done, total, detail="": seen.append(
+            (phase, done, total)
+        ),
+    )
+    assert seen == [("rollout", 64, 150), ("rollout", 128, 150), ("rollout", 150, 150)]
+    assert samples.s_n.shape == (150, 2) and np.all(np.isfinite(samples.s_n))
+    again = evaluation.collect_samples(skillset, 150, seed=4)
+    np.testing.assert_array_equal(samples.s_n, again.s_n)
+
+
+def test_line_progress_prints_one_line_per_phase() -> None:
+    import io
+
+    from opeb_cli.eval_progress import LineProgress
+
+    stream = io.StringIO()
+    progress = LineProgress(stream)
+    samples = evaluation.collect_samples(HandMadeSkillset(side=1.0, spread=0.64), 400, 0, progress)
+    result = evaluation.score_samples(
+        samples.z, samples.s_n, 1.0, 2, seed=0, steps=300, progress=progress
+    )
+    lines = stream.getvalue().splitlines()
+    assert [line.split(":")[0] for line in lines] == ["rollout", "fit", "score"]
+    assert f"{result.fit_steps:,} steps, kept step {result.best_step:,}" in lines[1]
+    assert "80 held-out samples" in lines[2]

@@ -33,8 +33,9 @@ def test_torch_and_jax_fits_agree_within_the_standard_error() -> None:
     np.testing.assert_array_equal(torch_result.test_index, jax_result.test_index)
 
 
+@pytest.mark.parametrize("fit", ["default", "legacy"])
 @pytest.mark.parametrize("image_shape", [None, (13, 13, 3)])
-def test_both_backends_take_the_same_steps(image_shape) -> None:
+def test_both_backends_take_the_same_steps(image_shape, fit: str) -> None:
     rng = np.random.default_rng(5)
     n = 400
     z = rng.uniform(-0.5, 0.5, (n, 2)).astype(np.float32)
@@ -45,7 +46,7 @@ def test_both_backends_take_the_same_steps(image_shape) -> None:
     results = [
         evaluation.score_samples(
             z, s_n, 1.0, 2, seed=4, steps=30, eval_every=10, image_shape=image_shape,
-            backend=backend,
+            backend=backend, fit=fit,
         )
         for backend in ("jax", "torch")
     ]
@@ -55,12 +56,14 @@ def test_both_backends_take_the_same_steps(image_shape) -> None:
     np.testing.assert_allclose(torch_result.test_log_q, jax_result.test_log_q, rtol=5e-3, atol=5e-3)
 
 
-def test_step_sizes_decay_from_the_learning_rate_to_zero() -> None:
-    rates = posterior_fit.learning_rates(4000)
-    assert rates[0] == pytest.approx(posterior_fit.LEARNING_RATE)
+@pytest.mark.parametrize("fit", ["default", "legacy"])
+def test_step_sizes_decay_from_the_learning_rate_to_zero(fit: str) -> None:
+    settings = posterior_fit.get_fit(fit)
+    rates = posterior_fit.learning_rates(4000, settings)
+    assert rates[0] == pytest.approx(settings.learning_rate)
     assert np.all(np.diff(rates) <= 0)
-    assert rates[-1] < 1e-3 * posterior_fit.LEARNING_RATE
-    assert rates[2000] == pytest.approx(0.5 * posterior_fit.LEARNING_RATE, rel=1e-3)
+    assert rates[-1] < 1e-3 * settings.learning_rate
+    assert rates[2000] == pytest.approx(0.5 * settings.learning_rate, rel=1e-3)
 
 
 def test_torch_fit_is_deterministic_for_a_seed_and_keeps_its_best_step() -> None:

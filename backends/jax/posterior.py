@@ -1,10 +1,11 @@
-"""The evaluation posterior's Adam steps in JAX (the trainer of :mod:`opeb_cli.posterior_fit`).
+"""The evaluation posterior's steps in JAX (the trainer of :mod:`opeb_cli.posterior_fit`).
 
-The network, the initial weights, the minibatch indices and the keep-the-best loop are
-framework-neutral and live in :mod:`opeb_cli.posterior_fit`; this module runs a chunk of Adam
+The settings, the initial weights, the minibatch indices and the keep-the-best loop are
+framework-neutral and live in :mod:`opeb_cli.posterior_fit`; this module runs a chunk of AdamW
 steps as one jitted ``jax.lax.scan`` over the given indices, and the log-density of
-``q(u | x)``: the MLP's Gaussian head, after :func:`backends.core.pixel_encoder_apply` for images
-(the flat ``x`` being row-major ``[row, col, channel]``).
+``q(u | x)``: the MLP's Gaussian head, after the image encoder for images (the flat ``x`` being
+row-major ``[row, col, channel]``): the pointwise one of :func:`backends.core.pixel_encoder_apply`
+or the convolutions of :func:`backends.core.keypoint_encoder_apply`.
 """
 
 from __future__ import annotations
@@ -16,25 +17,25 @@ import numpy as np
 
 from backends import core
 from opeb_cli import posterior_fit
+from opeb_cli.posterior_fit import FitSettings
 
 
 def fit_posterior(
     train: tuple[np.ndarray, np.ndarray],
     valid: tuple[np.ndarray, np.ndarray],
     seed: int,
-    steps: int,
-    batch: int,
-    eval_every: int,
+    settings: FitSettings,
     image_shape: tuple[int, int, int] | None = None,
+    progress: posterior_fit.FitProgress | None = None,
 ) -> posterior_fit.FittedPosterior:
-    """Adam on ``-log q(u | x)`` from ``train`` ``(x, u)``; keep the best on ``valid``."""
+    """AdamW on ``-log q(u | x)`` from ``train`` ``(x, u)``; keep the best on ``valid``."""
     return posterior_fit.fit(
-        JaxPosteriorTrainer, train, valid, seed, steps, batch, eval_every, image_shape
+        JaxPosteriorTrainer, train, valid, seed, settings, image_shape, progress
     )
 
 
 class JaxPosteriorTrainer:
-    """Parameters and Adam state on the default device, stepped by jitted scans."""
+    """Parameters and optimiser state on the default device, stepped by jitted scans."""
 
     def __init__(
         self,
@@ -42,10 +43,11 @@ class JaxPosteriorTrainer:
         train: tuple[np.ndarray, np.ndarray],
         valid: tuple[np.ndarray, np.ndarray],
         image_shape: tuple[int, int, int] | None,
+        settings: FitSettings,
     ) -> None:
         import jax.numpy as jnp
 
-        self._tools = _fit_tools(image_shape)
+        self._tools = _fit_tools(image_shape, settings.encoder, settings.weight_decay)
         self._params = {
             name: [(jnp.asarray(w), jnp.asarray(b)) for w, b in layers]
             for name, layers in params.items()
@@ -73,11 +75,17 @@ class JaxPosteriorTrainer:
         return np.asarray(log_q, dtype=np.float64)
 
 
-def _log_prob(params: Any, x: Any, u: Any, image_shape: tuple[int, int, int] | None) -> Any:
+def _log_prob(
+    params: Any, x: Any, u: Any, image_shape: tuple[int, int, int] | None, encoder: str
+) -> Any:
     """Per-sample ``log q(u | x)`` of the posterior network."""
     import jax
 
-    if image_shape is not None:
+    if image_shape is not None and encoder == "keypoints":
+        x = core.keypoint_encoder_apply(
+            params["encoder"], x, image_shape, detach=jax.lax.stop_gradient
+        )
+    elif image_shape is not None:
         x = core.pixel_encoder_apply(
             params["encoder"], x, image_shape, detach=jax.lax.stop_gradient
         )
@@ -86,9 +94,11 @@ def _log_prob(params: Any, x: Any, u: Any, image_shape: tuple[int, int, int] | N
 
 
 class _FitTools:
-    """The optimiser and the jitted functions of one image shape, built once."""
+    """The optimiser and the jitted functions of one image shape and encoder, built once."""
 
-    def __init__(self, image_shape: tuple[int, int, int] | None) -> None:
+    def __init__(
+        self, image_shape: tuple[int, int, int] | None, encoder: str, weight_decay: float
+    ) -> None:
         import jax
         import jax.numpy as jnp
         import optax
@@ -97,14 +107,17 @@ class _FitTools:
         self.optimizer = optax.scale_by_adam()
 
         def loss(params: Any, x: Any, u: Any) -> Any:
-            return -jnp.mean(_log_prob(params, x, u, image_shape))
+            return -jnp.mean(_log_prob(params, x, u, image_shape, encoder))
 
         def step(carry: Any, draw: Any, x: Any, u: Any) -> tuple[Any, None]:
             params, opt_state = carry
             index, rate = draw
             grads = jax.grad(loss)(params, x[index], u[index])
             direction, opt_state = self.optimizer.update(grads, opt_state, params)
-            params = jax.tree_util.tree_map(lambda p, d: p - rate * d, params, direction)
+            # decoupled weight decay (AdamW), on biases too, as torch.optim.AdamW does
+            params = jax.tree_util.tree_map(
+                lambda p, d: p - rate * (d + weight_decay * p), params, direction
+            )
             return (params, opt_state), None
 
         @jax.jit
@@ -114,12 +127,14 @@ class _FitTools:
             return carry
 
         self.run = run
-        self.log_prob = jax.jit(lambda params, x, u: _log_prob(params, x, u, image_shape))
+        self.log_prob = jax.jit(lambda params, x, u: _log_prob(params, x, u, image_shape, encoder))
         self.mean_log_prob = jax.jit(
-            lambda params, x, u: jnp.mean(_log_prob(params, x, u, image_shape))
+            lambda params, x, u: jnp.mean(_log_prob(params, x, u, image_shape, encoder))
         )
 
 
 @functools.cache
-def _fit_tools(image_shape: tuple[int, int, int] | None) -> _FitTools:
-    return _FitTools(image_shape)
+def _fit_tools(
+    image_shape: tuple[int, int, int] | None, encoder: str, weight_decay: float
+) -> _FitTools:
+    return _FitTools(image_shape, encoder, weight_decay)

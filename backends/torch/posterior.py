@@ -1,11 +1,12 @@
-"""The evaluation posterior's Adam steps in torch (the trainer of :mod:`opeb_cli.posterior_fit`).
+"""The evaluation posterior's steps in torch (the trainer of :mod:`opeb_cli.posterior_fit`).
 
-The network, the initial weights, the minibatch indices and the keep-the-best loop are
-framework-neutral and live in :mod:`opeb_cli.posterior_fit`; this module runs the Adam steps
-(``torch.optim.Adam``, fused) over the given indices and the log-density of ``q(u | x)``: the
-MLP's Gaussian head, after :func:`backends.core.pixel_encoder_apply` for images. From the same
-start on the same minibatches it follows the JAX fit up to float32 rounding
-(``tests/test_torch_evaluation.py``).
+The settings, the initial weights, the minibatch indices and the keep-the-best loop are
+framework-neutral and live in :mod:`opeb_cli.posterior_fit`; this module runs the AdamW steps
+(``torch.optim.AdamW``, fused) over the given indices and the log-density of ``q(u | x)``: the
+MLP's Gaussian head, after the image encoder for images: the pointwise one of
+:func:`backends.core.pixel_encoder_apply` or the convolutions of
+:func:`backends.core.keypoint_encoder_apply`. From the same start on the same minibatches it follows
+the JAX fit up to float32 rounding (``tests/test_torch_evaluation.py``).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from backends import core
 from backends.torch import runtime
 from backends.torch.networks import from_numpy as _tensor
 from opeb_cli import posterior_fit
+from opeb_cli.posterior_fit import FitSettings
 
 Layers = list[tuple[torch.Tensor, torch.Tensor]]
 
@@ -25,20 +27,19 @@ def fit_posterior(
     train: tuple[np.ndarray, np.ndarray],
     valid: tuple[np.ndarray, np.ndarray],
     seed: int,
-    steps: int,
-    batch: int,
-    eval_every: int,
+    settings: FitSettings,
     image_shape: tuple[int, int, int] | None = None,
+    progress: posterior_fit.FitProgress | None = None,
 ) -> posterior_fit.FittedPosterior:
-    """Adam on ``-log q(u | x)`` from ``train`` ``(x, u)``; keep the best on ``valid``."""
+    """AdamW on ``-log q(u | x)`` from ``train`` ``(x, u)``; keep the best on ``valid``."""
     runtime.configure_threads()
     return posterior_fit.fit(
-        TorchPosteriorTrainer, train, valid, seed, steps, batch, eval_every, image_shape
+        TorchPosteriorTrainer, train, valid, seed, settings, image_shape, progress
     )
 
 
 class TorchPosteriorTrainer:
-    """Leaf tensors with gradients and a fused Adam over them."""
+    """Leaf tensors with gradients and a fused AdamW over them."""
 
     def __init__(
         self,
@@ -46,15 +47,20 @@ class TorchPosteriorTrainer:
         train: tuple[np.ndarray, np.ndarray],
         valid: tuple[np.ndarray, np.ndarray],
         image_shape: tuple[int, int, int] | None,
+        settings: FitSettings,
     ) -> None:
         self._image_shape = image_shape
+        self._encoder = settings.encoder
         self._params = {
             name: [(_tensor(w).requires_grad_(True), _tensor(b).requires_grad_(True))
                    for w, b in layers]
             for name, layers in params.items()
         }
         leaves = [tensor for layers in self._params.values() for pair in layers for tensor in pair]
-        self._optimizer = torch.optim.Adam(leaves, lr=posterior_fit.LEARNING_RATE, fused=True)
+        # AdamW decays by the step's own rate, as the JAX fit does: p - rate (direction + wd p)
+        self._optimizer = torch.optim.AdamW(
+            leaves, lr=settings.learning_rate, weight_decay=settings.weight_decay, fused=True
+        )
         self._train = (_tensor(train[0]), _tensor(train[1]))
         self._valid = (_tensor(valid[0]), _tensor(valid[1]))
 
@@ -65,14 +71,16 @@ class TorchPosteriorTrainer:
             torch.from_numpy(np.ascontiguousarray(indices, dtype=np.int64)), rates.tolist()
         ):
             group["lr"] = rate
-            loss = -torch.mean(_log_prob(self._params, x[index], u[index], self._image_shape))
+            log_q = _log_prob(self._params, x[index], u[index], self._image_shape, self._encoder)
+            loss = -torch.mean(log_q)
             self._optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self._optimizer.step()
 
     def validation_score(self) -> float:
         with torch.no_grad():
-            return float(torch.mean(_log_prob(self._params, *self._valid, self._image_shape)))
+            log_q = _log_prob(self._params, *self._valid, self._image_shape, self._encoder)
+            return float(torch.mean(log_q))
 
     def snapshot(self) -> dict[str, Layers]:
         return {
@@ -82,15 +90,23 @@ class TorchPosteriorTrainer:
 
     def log_prob(self, params: dict[str, Layers], x: np.ndarray, u: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            log_q = _log_prob(params, _tensor(x), _tensor(u), self._image_shape)
+            log_q = _log_prob(params, _tensor(x), _tensor(u), self._image_shape, self._encoder)
         return log_q.numpy().astype(np.float64)
 
 
 def _log_prob(
-    params: dict[str, Layers], x: torch.Tensor, u: torch.Tensor, image_shape
+    params: dict[str, Layers],
+    x: torch.Tensor,
+    u: torch.Tensor,
+    image_shape: tuple[int, int, int] | None,
+    encoder: str,
 ) -> torch.Tensor:
     """Per-sample ``log q(u | x)`` of the posterior network."""
-    if image_shape is not None:
+    if image_shape is not None and encoder == "keypoints":
+        x = core.keypoint_encoder_apply(
+            params["encoder"], x, image_shape, detach=torch.Tensor.detach
+        )
+    elif image_shape is not None:
         x = core.pixel_encoder_apply(params["encoder"], x, image_shape, detach=torch.Tensor.detach)
     mean, log_std = core.gaussian_head(_mlp(params["head"], x))
     return core.gaussian_log_prob(u, mean, log_std)
