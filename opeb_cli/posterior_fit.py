@@ -98,9 +98,9 @@ LEGACY = FitSettings(
 DEFAULT = FitSettings(
     name="default",
     hidden=(256, 256, 256),
-    encoder="keypoints",
-    encoder_channels=(16, 16, 16),
-    encoder_kernels=(3, 1, 1),
+    encoder="pointwise",
+    encoder_channels=(16, 16),
+    encoder_kernels=(1, 1),
     learning_rate=2e-3,
     final_fraction=0.0,
     weight_decay=1e-4,
@@ -111,8 +111,11 @@ DEFAULT = FitSettings(
     patience=5,
 )
 # Images: each step also runs the encoder, so fewer, larger steps keep the fit within its time.
+# The keypoint encoder (encoder="keypoints", encoder_kernels=(3, 1, 1), encoder_channels=(16, 16,
+# 16)) reads 0.53 nats more on a qr-nav checkpoint but 1.7 less on a qr-pick-place one
+# (docs/evaluation.md), so the pointwise encoder stays the default.
 DEFAULT_IMAGES = DEFAULT.replace(
-    name="default", learning_rate=4e-3, max_steps=3000, min_steps=2200
+    name="default", learning_rate=4e-3, max_steps=5000, min_steps=3800
 )
 FITS = {"default": DEFAULT, "legacy": LEGACY}
 IMAGE_FITS = {"default": DEFAULT_IMAGES, "legacy": LEGACY}

@@ -56,6 +56,8 @@ def test_same_seed_gives_the_same_nats() -> None:
     first = evaluation.quick_evaluate(skillset, 2_000, seed=3)
     second = evaluation.quick_evaluate(skillset, 2_000, seed=3)
     assert first.summary() == second.summary()
+    # the training's quick check runs the fit of opeb eval, so the two read alike
+    assert first.fit == posterior_fit.DEFAULT.summary()
 
 
 def test_collect_samples_is_fresh_randomness_fixed_by_the_seed() -> None:

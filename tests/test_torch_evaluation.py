@@ -33,9 +33,14 @@ def test_torch_and_jax_fits_agree_within_the_standard_error() -> None:
     np.testing.assert_array_equal(torch_result.test_index, jax_result.test_index)
 
 
-@pytest.mark.parametrize("fit", ["default", "legacy"])
+KEYPOINTS = posterior_fit.DEFAULT_IMAGES.replace(
+    encoder="keypoints", encoder_channels=(16, 16, 16), encoder_kernels=(3, 1, 1)
+)
+
+
+@pytest.mark.parametrize("fit", ["default", "legacy", KEYPOINTS], ids=["default", "legacy", "kp"])
 @pytest.mark.parametrize("image_shape", [None, (13, 13, 3)])
-def test_both_backends_take_the_same_steps(image_shape, fit: str) -> None:
+def test_both_backends_take_the_same_steps(image_shape, fit) -> None:
     rng = np.random.default_rng(5)
     n = 400
     z = rng.uniform(-0.5, 0.5, (n, 2)).astype(np.float32)
@@ -89,3 +94,24 @@ def test_torch_fit_reads_images_through_the_encoder() -> None:
     )
     assert np.isfinite(result.nats) and result.test_log_q.shape == (40,)
     assert FOUR_ROOMS.image_shape is None
+
+
+def test_the_keypoint_encoders_3x3_layer_is_torchs_conv2d() -> None:
+    import torch
+
+    from backends import core
+
+    rng = np.random.default_rng(1)
+    kernel = rng.normal(size=(3, 3, 3, 4)).astype(np.float32)
+    bias = rng.normal(size=4).astype(np.float32)
+    images = rng.random((2, 5 * 6 * 3), dtype=np.float32)
+    ours = core.keypoint_encoder_apply([(kernel, bias)], images, (5, 6, 3))
+    nchw = torch.from_numpy(images.reshape(2, 5, 6, 3)).permute(0, 3, 1, 2)
+    maps = torch.nn.functional.conv2d(
+        nchw, torch.from_numpy(kernel).permute(3, 2, 0, 1), torch.from_numpy(bias), padding=1
+    )
+    flat = maps.permute(0, 2, 3, 1).reshape(2, 30, 4).numpy()
+    expected = core.keypoint_features(flat, 5, 6)
+    assert ours.shape == (2, 12)
+    np.testing.assert_allclose(ours, expected, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(ours[:, 8:], flat.max(axis=1), rtol=1e-5)  # the peaks
