@@ -8,7 +8,6 @@ the samples are gathered once; the progress goes to stderr, a line per phase off
 from __future__ import annotations
 
 import json
-import resource
 import subprocess
 import sys
 import time
@@ -72,16 +71,20 @@ def test_the_memory_bound_follows_the_observation_size() -> None:
 
 def test_a_billion_samples_ends_fast_and_small(make_checkpoint, tmp_path: Path) -> None:
     path = make_checkpoint()
-    code = (
-        "import sys; from opeb_cli.app import app; "
-        f"sys.argv = ['opeb', 'eval', {str(path)!r}, '--samples', '1000000000']; app()"
+    peak = tmp_path / "peak"
+    code = (  # the child writes its own peak memory: RUSAGE_CHILDREN holds earlier children too
+        "import resource, sys\nfrom opeb_cli.app import app\n"
+        f"sys.argv = ['opeb', 'eval', {str(path)!r}, '--samples', '1000000000']\n"
+        "try:\n    app()\nfinally:\n"
+        f"    open({str(peak)!r}, 'w').write(str(resource.getrusage(resource.RUSAGE_SELF)"
+        ".ru_maxrss))\n"
     )
     started = time.perf_counter()
     done = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=False, cwd=tmp_path
     )
     seconds = time.perf_counter() - started
-    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    peak_mb = int(peak.read_text()) / 1024  # Linux: kilobytes
     assert done.returncode == 2, done.stderr
     assert len(done.stderr.strip().splitlines()) == 1 and "does not fit" in done.stderr
     assert seconds < 5.0 and peak_mb < 500, (seconds, peak_mb)

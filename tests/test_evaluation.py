@@ -184,7 +184,8 @@ def test_the_legacy_fit_is_the_old_fixed_8000_steps() -> None:
     assert (legacy.max_steps, legacy.batch, legacy.patience, legacy.encoder) == (
         8000, 512, 0, "pointwise"
     )
-    assert posterior_fit.get_fit("default").max_steps <= legacy.max_steps / 4
+    default = posterior_fit.get_fit("default")  # fewer samples through the network in all
+    assert default.batch * default.max_steps < legacy.batch * legacy.max_steps / 4
     with pytest.raises(posterior_fit.UnknownFitError, match="legacy"):
         posterior_fit.get_fit("fastest")
 
