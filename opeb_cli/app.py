@@ -283,7 +283,7 @@ def _join_processes(
 @app.command("eval")
 def evaluate(
     checkpoint: Annotated[Path, typer.Argument(help="run.ckpt, or the run folder holding it.")],
-    samples: Annotated[int, typer.Option(min=20, help="Fresh skills to score.")] = 50000,
+    samples: Annotated[int, typer.Option(help="Fresh skills to score (at least 20).")] = 50000,
     seed: Annotated[int, typer.Option(help="Evaluation seed (independent of training).")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
     dump: Annotated[Path | None, typer.Option(help="Also write the samples to this .npz.")] = None,
@@ -291,23 +291,41 @@ def evaluate(
         str | None,
         typer.Option(help="jax or torch: fits the posterior; default: the one that trained."),
     ] = None,
+    fit: Annotated[
+        str,
+        typer.Option(
+            help="The posterior fit: legacy (8,000 steps, the protocol of every reported number) "
+            "or default (about 4x faster; it can read lower, docs/evaluation.md)."
+        ),
+    ] = "legacy",
     trust_env: TrustEnv = False,
 ) -> None:
     """Measure I^V(Z; S_n) in nats with a fresh posterior (docs/evaluation.md); writes eval.json.
 
     On a folder of seeds (opeb train --seeds) evaluates every seed, then the statistics over them.
     """
-    from opeb_cli import evaluation, seed_eval, seeds
+    from opeb_cli import eval_limits, evaluation, posterior_fit, seed_eval, seeds
+    from opeb_cli.eval_progress import reporter
 
     if seeds.is_multi_seed(checkpoint):
-        options = dict(samples=samples, seed=seed, as_json=as_json, dump=dump, backend=backend)
+        options = dict(samples=samples, seed=seed, as_json=as_json, dump=dump, backend=backend,
+                       fit=fit)
         seed_eval.evaluate_seeds(checkpoint, **options)
         return
 
     _allow_code([], trust_env)
     ckpt, skillset, path = _open_skillset(checkpoint)
+    try:  # refused before any rollout, so that no result is lost
+        settings = posterior_fit.get_fit(fit, skillset.env.image_shape is not None)
+        eval_limits.check_sample_count(skillset.env, samples)
+        if dump is not None:
+            eval_limits.check_dump_path(dump)
+    except ValueError as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(2) from None
     backend = backend or ckpt.meta.get("backend") or "jax"
-    result = evaluation.evaluate_skillset(skillset, samples, seed, backend=backend)
+    with reporter(Console(stderr=True)) as progress:
+        result, data = evaluation.evaluate(skillset, samples, seed, backend, settings, progress)
     counters = ckpt.counters
     report = jsonable({
         "nats": result.nats,
@@ -325,6 +343,9 @@ def evaluate(
         "seed": seed,
         "samples": result.samples,
         "checkpoint": str(path),
+        "fit": result.fit,
+        "fit_steps": result.fit_steps,
+        "best_step": result.best_step,
         "provenance": provenance.provenance(),
     })
     try:
@@ -334,12 +355,24 @@ def evaluate(
         typer.echo(f"note: eval.json not written ({error.strerror})", err=True)
     except RunLockError as error:
         typer.echo(f"note: {error}", err=True)
-    if dump is not None:
-        # The same seed draws the same skills and noise: these are the samples just scored.
-        evaluation.write_samples(dump, evaluation.collect_samples(skillset, samples, seed))
+    console = Console()
     if as_json:
         typer.echo(json.dumps(report))
-        return
+    else:
+        console.print(_eval_table(path, result, report, backend))
+    if dump is not None:  # after the result is out: a failed dump loses nothing else
+        try:
+            evaluation.write_samples(dump, data)
+        except OSError as error:
+            reason = error.strerror or error
+            typer.echo(f"error: samples not written to {dump} ({reason})", err=True)
+            raise typer.Exit(1) from None
+        if not as_json:
+            console.print(f"samples: {dump}", markup=False, highlight=False, soft_wrap=True)
+
+
+def _eval_table(path: Path, result: Any, report: dict[str, Any], backend: str) -> Table:
+    """The table ``opeb eval`` prints."""
     table = Table(title=f"I^V(Z; S_n) of {path}", show_header=False)
     rows = [
         ("I^V (nats)", f"{result.nats:.3f} ± {result.stderr:.3f}"),
@@ -351,15 +384,13 @@ def evaluate(
         ("training wall time", _seconds(report["train_seconds"])),
         ("backend, devices", f"{report['backend']}, {report['devices'] or 'unknown'}"),
         ("posterior fitted with", backend),
+        ("posterior fit", _fit_words(result)),
         ("environment", report["env"]),
-        ("evaluation seed, samples", f"{seed}, {result.samples:,}"),
+        ("evaluation seed, samples", f"{report['seed']}, {result.samples:,}"),
     ]
     for name, value in rows:
         table.add_row(name, value)
-    console = Console()
-    console.print(table)
-    if dump is not None:
-        console.print(f"samples: {dump}", markup=False, highlight=False, soft_wrap=True)
+    return table
 
 
 @viz_app.command("entropies")
@@ -568,6 +599,11 @@ def _open_skillset(path: Path) -> tuple[Checkpoint, Skillset, Path]:
     except ValidationError as error:
         raise CheckpointError(f"{str(file)!r}: {describe_validation_error(error)}") from None
     return checkpoint, skillset, file
+
+
+def _fit_words(result: Any) -> str:
+    name = result.fit.get("name", "unknown")
+    return f"{name}: {result.fit_steps:,} steps, kept step {result.best_step:,}"
 
 
 def _number(value: Any) -> str:

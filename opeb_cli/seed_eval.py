@@ -34,6 +34,7 @@ def evaluate_seeds(
     as_json: bool,
     dump: Path | None,
     backend: str | None,
+    fit: str = "legacy",
 ) -> dict[str, Any]:
     """Evaluate every trained seed of ``run``; print and write the per-seed and overall results."""
     from opeb_cli.app import evaluate
@@ -59,7 +60,7 @@ def evaluate_seeds(
         captured = io.StringIO()
         with contextlib.redirect_stdout(captured):
             evaluate(checkpoint=folder, samples=samples, seed=seed, as_json=True, dump=None,
-                     backend=backend)  # fmt: skip
+                     backend=backend, fit=fit)  # fmt: skip
         per_seed.append({"training_seed": number, "run_dir": str(folder),
                          **json.loads(captured.getvalue())})  # fmt: skip
     nats = [row["nats"] for row in per_seed]  # None where the evaluation was not finite
