@@ -330,6 +330,23 @@ def test_eval_of_a_device_file_is_refused_quickly(tmp_path: Path) -> None:
     assert seconds < 5 and mib < 500, (seconds, mib)
 
 
+def test_a_billion_samples_are_refused_quickly(tmp_path: Path, make_checkpoint) -> None:
+    ckpt = make_checkpoint()
+    done, seconds, mib = run_cli(["eval", str(ckpt), "--samples", "1000000000"], tmp_path)
+    assert_one_line_child(done, "--samples")
+    assert seconds < 5 and mib < 500, (seconds, mib)
+    assert not (ckpt.parent / "eval.json").exists()
+
+
+def test_eval_loses_no_result_to_its_dump(runner, make_checkpoint, tmp_path: Path) -> None:
+    ckpt = make_checkpoint()
+    (tmp_path / "a-file").write_text("")
+    refused = runner.invoke(app, ["eval", str(ckpt), "--samples", "200", "--dump",
+                                  str(tmp_path / "a-file" / "samples.npz")])
+    assert_one_line_error(refused, "samples.npz")
+    assert not (ckpt.parent / "eval.json").exists()  # refused before the evaluation started
+
+
 def test_a_checkpoint_that_inflates_is_refused(tmp_path: Path, make_checkpoint) -> None:
     import zipfile
 
