@@ -324,6 +324,7 @@ def evaluate(
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(2) from None
     backend = backend or ckpt.meta.get("backend") or "jax"
+    evaluation.check_backend(backend)  # an unknown or missing backend: before any rollout
     with reporter(Console(stderr=True)) as progress:
         result, data = evaluation.evaluate(skillset, samples, seed, backend, settings, progress)
     counters = ckpt.counters

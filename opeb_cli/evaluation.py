@@ -332,6 +332,11 @@ def standardisation(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean.astype(np.float32), np.where(std > 1e-8, std, 1.0).astype(np.float32)
 
 
+def check_backend(backend: str) -> None:
+    """Raise ``BackendUnavailableError`` now, before any rollout, if ``backend`` cannot fit."""
+    _posterior_fitter(backend)
+
+
 def _posterior_fitter(backend: str) -> Any:
     """The module ``backends.<backend>.posterior``, which offers ``fit_posterior``."""
     from backends import BACKENDS, BackendUnavailableError

@@ -112,7 +112,7 @@ def test_baseline_trains_counts_its_rollouts_and_is_evaluated(
 
     evaluated = runner.invoke(app, ["eval", str(out), "--samples", "400", "--json"])
     assert evaluated.exit_code == 0, evaluated.output
-    report = json.loads(evaluated.output)
+    report = json.loads(evaluated.stdout)  # progress lines go to stderr
     assert report["skills_executed"] == counters["skills_executed"]
     assert report["primitive_steps"] == counters["primitive_steps"]
     assert np.isfinite(report["nats"])

@@ -8,9 +8,6 @@ the samples are gathered once; the progress goes to stderr, a line per phase off
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -69,25 +66,8 @@ def test_the_memory_bound_follows_the_observation_size() -> None:
         eval_limits.check_sample_count(qr_nav, 50_000, enough - 1)
 
 
-def test_a_billion_samples_ends_fast_and_small(make_checkpoint, tmp_path: Path) -> None:
-    path = make_checkpoint()
-    peak = tmp_path / "peak"
-    code = (  # the child writes its own peak memory: RUSAGE_CHILDREN holds earlier children too
-        "import resource, sys\nfrom opeb_cli.app import app\n"
-        f"sys.argv = ['opeb', 'eval', {str(path)!r}, '--samples', '1000000000']\n"
-        "try:\n    app()\nfinally:\n"
-        f"    open({str(peak)!r}, 'w').write(str(resource.getrusage(resource.RUSAGE_SELF)"
-        ".ru_maxrss))\n"
-    )
-    started = time.perf_counter()
-    done = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=False, cwd=tmp_path
-    )
-    seconds = time.perf_counter() - started
-    peak_mb = int(peak.read_text()) / 1024  # Linux: kilobytes
-    assert done.returncode == 2, done.stderr
-    assert len(done.stderr.strip().splitlines()) == 1 and "does not fit" in done.stderr
-    assert seconds < 5.0 and peak_mb < 500, (seconds, peak_mb)
+# A billion samples: tests/test_hostile_inputs.py (its peak memory is the command's own; a
+# child's ru_maxrss would carry the forking pytest worker's across exec).
 
 
 @pytest.mark.parametrize(
@@ -153,7 +133,8 @@ def test_eval_writes_the_fit_and_its_kept_step_and_a_line_per_phase(
 ) -> None:
     path = make_checkpoint()
     result = runner.invoke(
-        app, ["eval", str(path), "--samples", "300", "--json", "--backend", "jax"]
+        app, ["eval", str(path), "--samples", "300", "--json", "--backend", "jax",
+              "--fit", "default"]
     )
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)  # stdout holds the one object; progress is on stderr

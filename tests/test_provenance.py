@@ -19,6 +19,13 @@ SMOKE = ["train", "--preset", "smoke", "--backend", "jax", "--set", "budget.upda
 REPO = Path(__file__).resolve().parents[1]
 
 
+def whole(score):
+    """A fake of ``evaluation.evaluate`` (result and samples) from one of the result alone."""
+    return lambda skillset, samples, seed, backend, *rest: (
+        score(skillset, samples, seed, backend), None
+    )
+
+
 def check_record(record: dict) -> None:
     """A provenance record names opeb's and NumPy's versions, the platform, the command, a time."""
     versions = record["versions"]
@@ -78,7 +85,7 @@ def test_train_and_eval_record_where_they_came_from(
             samples=samples, seed=seed, fit_steps=10, best_step=10,
         )
 
-    monkeypatch.setattr(evaluation, "evaluate_skillset", fake_evaluate)
+    monkeypatch.setattr(evaluation, "evaluate", whole(fake_evaluate))
     result = runner.invoke(app, ["eval", "run", "--samples", "100"])
     assert result.exit_code == 0, result.output
     report = json.loads((run / "eval.json").read_text())

@@ -34,6 +34,13 @@ def fake_children(monkeypatch: pytest.MonkeyPatch, fake_backend) -> None:
     monkeypatch.setattr(seeds, "child_command", lambda: [sys.executable, str(FAKE_OPEB)])
 
 
+def whole(score):
+    """A fake of ``evaluation.evaluate`` (result and samples) from one of the result alone."""
+    return lambda skillset, samples, seed, backend, *rest: (
+        score(skillset, samples, seed, backend), None
+    )
+
+
 def updates_of(folder: Path) -> int:
     return int(load_checkpoint(folder).counters["updates"])
 
@@ -242,7 +249,7 @@ def test_eval_of_a_seed_folder_scores_every_seed_and_gives_the_statistics(
         result.nats = next(scores)
         return result
 
-    monkeypatch.setattr(evaluation, "evaluate_skillset", score)
+    monkeypatch.setattr(evaluation, "evaluate", whole(score))
     result = runner.invoke(app, ["eval", str(run), "--samples", "100", "--json"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
@@ -271,7 +278,7 @@ def test_eval_of_a_seed_folder_refuses_dump_and_notes_untrained_seeds(
     fake_seeds(run, make_checkpoint, [0])
     manifest = {"format": "opeb-seeds", "version": 1, "seeds": [0, 1]}
     (run / "seeds.json").write_text(json.dumps(manifest))
-    monkeypatch.setattr(evaluation, "evaluate_skillset", lambda s, n, seed, backend: fake_result(n))
+    monkeypatch.setattr(evaluation, "evaluate", whole(lambda s, n, seed, backend: fake_result(n)))
     dumped = runner.invoke(app, ["eval", str(run), "--dump", str(tmp_path / "x.npz")])
     assert_one_line_error(dumped, "--dump writes one run's samples")
     result = runner.invoke(app, ["eval", str(run), "--samples", "100", "--json"])
@@ -311,7 +318,7 @@ def test_eval_of_a_seed_folder_leaves_non_finite_nats_out_of_the_statistics(
         result.nats = next(scores)
         return result
 
-    monkeypatch.setattr(evaluation, "evaluate_skillset", score)
+    monkeypatch.setattr(evaluation, "evaluate", whole(score))
     result = runner.invoke(app, ["eval", str(run), "--samples", "100", "--json"])
     assert result.exit_code == 0, result.output
     assert "seed(s) 0 scored no finite nats" in result.stderr
