@@ -257,13 +257,13 @@ def train_seeds(
     backends.get_backend(config.backend).check()
     _refuse_distributed_environment(config.backend)
     run = out if out is not None else default_run_dir(config)
-    trust = [*_trust_args(config.env), *child_flags]
+    passed_on = [*_trust_args(config.env), *child_flags]  # added to every seed's opeb train
     with make_run_dir(run, config):  # RUN/config.yaml is the shared config; one parent per RUN
         manifest = {"format": FORMAT, "version": VERSION, "seeds": seeds}
         (run / MANIFEST).write_text(json.dumps(manifest) + "\n", "utf-8")
         total = config.budget.updates
         jobs = [
-            Job(seed, seed_dir(run, seed), [*_fresh_args(run, seed), *trust], total)
+            Job(seed, seed_dir(run, seed), [*_fresh_args(run, seed), *passed_on], total)
             for seed in seeds
         ]
         _say(console, f"training seeds {seeds_text} ({len(seeds)}) of {config.env} into {run}, "
@@ -372,7 +372,7 @@ def resume_seeds(
         raise ConfigError(f"--env {env}: the seeds of {str(run)!r} train {shared.env!r}")
     updated = resumed_config(shared, sets, {"backend": backend} if backend is not None else {})
     check_backend(updated)
-    trust = [*_trust_args(updated.env), *child_flags]  # passed to every seed's opeb train
+    passed_on = [*_trust_args(updated.env), *child_flags]  # added to every seed's opeb train
     jobs: list[Job] = []
     complete: list[int] = []
     leftovers: list[Path] = []
@@ -381,7 +381,7 @@ def resume_seeds(
         if not (folder / CHECKPOINT_NAME).exists():
             leftovers += _leftovers(folder)
             jobs.append(
-                Job(seed, folder, [*_fresh_args(run, seed), *trust], updated.budget.updates)
+                Job(seed, folder, [*_fresh_args(run, seed), *passed_on], updated.budget.updates)
             )
             continue
         checkpoint = load_checkpoint(folder)
@@ -395,7 +395,7 @@ def resume_seeds(
         args = ["train", "--resume", str(folder)]
         args += [item for value in sets for item in ("--set", value)]
         args += ["--backend", backend] if backend is not None else []
-        args += trust
+        args += passed_on
         jobs.append(Job(seed, folder, args, plan.config.budget.updates))
     if not jobs:
         raise ConfigError(

@@ -34,6 +34,18 @@ def fake_children(monkeypatch: pytest.MonkeyPatch, fake_backend) -> None:
     monkeypatch.setattr(seeds, "child_command", lambda: [sys.executable, str(FAKE_OPEB)])
 
 
+def scripted(nats: list[float]):
+    """A fake single-run result whose nats are the next of ``nats``, one per call."""
+    remaining = iter(nats)
+
+    def score(skillset, samples, seed, backend):
+        result = fake_result(samples)
+        result.nats = next(remaining)
+        return result
+
+    return score
+
+
 def whole(score):
     """A fake of ``evaluation.evaluate`` (result and samples) from one of the result alone."""
     return lambda skillset, samples, seed, backend, *rest: (
@@ -242,14 +254,8 @@ def test_eval_of_a_seed_folder_scores_every_seed_and_gives_the_statistics(
 ) -> None:
     run = tmp_path / "many"
     fake_seeds(run, make_checkpoint, [0, 1, 2, 10])
-    scores = iter([5.0, 6.0, 7.5, 4.0, 5.0, 6.0, 7.5, 4.0])  # the seeds in order, twice
-
-    def score(skillset, samples, seed, backend):
-        result = fake_result(samples)
-        result.nats = next(scores)
-        return result
-
-    monkeypatch.setattr(evaluation, "evaluate", whole(score))
+    scores = [5.0, 6.0, 7.5, 4.0, 5.0, 6.0, 7.5, 4.0]  # the seeds in order, twice
+    monkeypatch.setattr(evaluation, "evaluate", whole(scripted(scores)))
     result = runner.invoke(app, ["eval", str(run), "--samples", "100", "--json"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
@@ -311,14 +317,7 @@ def test_eval_of_a_seed_folder_leaves_non_finite_nats_out_of_the_statistics(
 ) -> None:
     run = tmp_path / "many"
     fake_seeds(run, make_checkpoint, [0, 1, 2])
-    scores = iter([float("nan"), 3.0, 4.0])
-
-    def score(skillset, samples, seed, backend):
-        result = fake_result(samples)
-        result.nats = next(scores)
-        return result
-
-    monkeypatch.setattr(evaluation, "evaluate", whole(score))
+    monkeypatch.setattr(evaluation, "evaluate", whole(scripted([float("nan"), 3.0, 4.0])))
     result = runner.invoke(app, ["eval", str(run), "--samples", "100", "--json"])
     assert result.exit_code == 0, result.output
     assert "seed(s) 0 scored no finite nats" in result.stderr
