@@ -56,6 +56,33 @@ def gaussian_kl_one_sample(
     )
 
 
+def balanced_kl(
+    kl_fn: Any,
+    p: tuple[Array, ...],
+    q: tuple[Array, ...],
+    balance: float,
+    detach: Any,
+) -> Array:
+    """``kl_fn(*p, *q)`` with its gradient split between the two sides (KL balancing).
+
+    The value is ``kl_fn``'s. The gradient reaching ``p`` (the latent model's side) is scaled by
+    ``2 (1 - balance)`` and the one reaching ``q`` (the abstraction's side) by ``2 balance``, so
+    ``balance = 0.5`` is the plain KL's gradient and a larger one moves the abstraction towards
+    the latent model faster than the latent model is pulled back (DreamerV2's KL balancing;
+    ``reward.kl_balance``). ``detach`` is the framework's stop-gradient.
+    """
+    plain = kl_fn(*p, *q)
+    if balance == 0.5:
+        return plain
+    to_p = kl_fn(*p, *(detach(x) for x in q))
+    to_q = kl_fn(*(detach(x) for x in p), *q)
+    return (
+        detach(plain)
+        + 2.0 * (1.0 - balance) * (to_p - detach(to_p))
+        + 2.0 * balance * (to_q - detach(to_q))
+    )
+
+
 def skill_entropy(skill_dim: int, side: Array) -> Array:
     """``H(Z | l) = d log l`` of the uniform skill cube of side ``l``."""
     xp = array_namespace(side)
@@ -73,10 +100,21 @@ def reward(h_z: Array, mean_log_q: Array, mean_kl: Array) -> Array:
 
 
 def reward_function_objective(
-    mean_log_q: Array, mean_replay_kl: Array, kl_weight: Array | float = 1.0
+    mean_log_q: Array,
+    mean_replay_kl: Array,
+    kl_weight: Array | float = 1.0,
+    free_nats: Array | float = 0.0,
 ) -> Array:
     """Eq. 7: what the latent model, abstraction and posterior maximise (``kl_weight`` is 1
-    except during the warm-up of :func:`kl_weight`)."""
+    except during the warm-up of :func:`kl_weight`).
+
+    ``free_nats`` (``reward.kl_free_nats``): a mean replay KL below it costs nothing, so the latent
+    model may carry that much information about the actions before the abstraction has learned
+    to follow (the "free bits" of VAEs against posterior collapse)."""
+    if not isinstance(free_nats, float | int) or free_nats > 0:
+        xp = array_namespace(mean_replay_kl)
+        floor = xp.asarray(free_nats, dtype=mean_replay_kl.dtype)
+        mean_replay_kl = xp.maximum(mean_replay_kl, floor)
     return mean_log_q - kl_weight * mean_replay_kl
 
 
@@ -91,6 +129,23 @@ def kl_weight(steps_taken: Array, warmup_steps: int, start: float) -> Array | fl
         return 1.0
     xp = array_namespace(steps_taken)
     return xp.minimum(start + (1.0 - start) * steps_taken / warmup_steps, 1.0)
+
+
+def free_nats(steps_taken: Array, free: float, steps: int) -> Array | float:
+    """The replay KL Eq. 7 does not charge after ``steps_taken`` steps of the shared reward
+    networks: ``free`` nats (``reward.kl_free_nats``), falling linearly to 0 over ``steps``
+    (``reward.kl_free_steps``; 0 keeps it constant).
+
+    Measured on four-rooms (``docs/algorithm.md``, "Why some seeds fail"): without it, the latent
+    model of some seeds stays uninformative (replay KL and ``log q`` both near 1 nat) while the
+    skills already spread over the room.
+    """
+    if free <= 0:
+        return 0.0
+    if steps <= 0:
+        return free
+    xp = array_namespace(steps_taken)
+    return free * xp.maximum(1.0 - steps_taken / steps, 0.0)
 
 
 def mlp_apply(params: MLPParams, x: Array, activation: str = "elu") -> Array:

@@ -226,6 +226,33 @@ class RewardConfig(_Section):
     kl_estimator: Literal["closed-form", "one-sample"] = Field(
         "closed-form", description="Eq. 7's KL on replay: exact expectation or the paper's sample."
     )
+    kl_balance: float = Field(
+        0.5,
+        gt=0,
+        lt=1,
+        description=(
+            "Share of the replay KL's gradient in Eq. 7 that moves the abstraction towards the "
+            "latent model (the rest pulls the latent model back); 0.5 is the plain KL."
+        ),
+    )
+    kl_free_nats: float = Field(
+        0.0,
+        ge=0,
+        le=100,
+        description=(
+            "Eq. 7 charges the shared networks' mean replay KL only above this many nats (free "
+            "bits), falling to 0 over kl_free_steps; 0 charges all of it."
+        ),
+    )
+    kl_free_steps: int = Field(
+        0,
+        ge=0,
+        le=MAX_STEP_COUNT,
+        description=(
+            "Steps of the shared reward networks over which kl_free_nats falls linearly to 0 "
+            "(0: it stays)."
+        ),
+    )
 
 
 class PerParameterConfig(_Section):

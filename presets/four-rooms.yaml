@@ -1,19 +1,26 @@
 # The default four-rooms run: the pathwise estimator (one shared set of reward functions, the
-# skillset moved by the autodiff gradient of its reward), which measures best within ten minutes
-# on two CPU cores. Half of every replay batch comes from the newest phase, and the latent
-# channel has a finite resolution (reward.latent_min_log_std): both keep the KL term honest.
-description: Four rooms, pathwise gradient of the reward, under 10 minutes on 2 CPU cores.
+# skillset moved by the autodiff gradient of its reward). Half of every replay batch comes from
+# the newest phase, and the latent channel has a finite resolution (reward.latent_min_log_std):
+# both keep the KL term honest. Two settings keep every seed learning (docs/algorithm.md, "Why
+# some seeds stall"): the policy's output layer starts ten times larger (init_scale 1.0) and the
+# skill cube three times wider (skill_side.initial 3), so the first phases already vary along
+# both skill dimensions; and the first 200 updates' replay KL is free up to 2 nats, falling to 0
+# (reward.kl_free_nats over kl_free_steps), so the latent model can carry information about the
+# actions before the abstraction has learned to follow it.
+description: Four rooms, pathwise gradient of the reward, 2,000 updates (a few minutes on a CPU core).
 env: four-rooms
 estimator: pathwise
 budget:
   updates: 2000
-  seconds: 540
 interaction:
   skills_per_phase: 256
   replay_capacity: 4096
   recent_fraction: 0.5
+skill_side:
+  initial: 3.0
 policy:
   hidden: [32]
+  init_scale: 1.0
   lr: 1.0e-3
   lr_final_fraction: 0.1
   steps_per_update: 5
@@ -22,6 +29,8 @@ reward:
   inner_steps: 40
   batch: 128
   latent_min_log_std: -4.0
+  kl_free_nats: 2.0
+  kl_free_steps: 8000
 logging:
   log_every: 50
   quick_eval_every: 250

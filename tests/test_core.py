@@ -416,3 +416,37 @@ def test_jax_gradient_of_gaussian_kl_with_respect_to_log_std_matches_finite_diff
         [(kl_np(lsq + eps * e) - kl_np(lsq - eps * e)) / (2 * eps) for e in np.eye(3)]
     )
     np.testing.assert_allclose(np.asarray(grad), finite, rtol=1e-4, atol=1e-5)
+
+
+def _kl_gradients(balance: float):
+    """d KL / d (mean_p, mean_q) of :func:`core.balanced_kl` at one fixed pair, with JAX."""
+    mp, lsp = jnp.asarray([0.3, -0.2]), jnp.asarray([-0.5, 0.1])
+    mq, lsq = jnp.asarray([-0.1, 0.4]), jnp.asarray([0.2, -0.3])
+
+    def kl(mean_p, mean_q):
+        return jnp.sum(
+            core.balanced_kl(
+                core.gaussian_kl, (mean_p, lsp), (mean_q, lsq), balance, jax.lax.stop_gradient
+            )
+        )
+
+    return kl(mp, mq), jax.grad(kl, argnums=(0, 1))(mp, mq)
+
+
+def test_balanced_kl_keeps_the_value_and_splits_the_gradient_between_the_two_sides():
+    plain_value, (plain_p, plain_q) = _kl_gradients(0.5)
+    value, (grad_p, grad_q) = _kl_gradients(0.8)
+    np.testing.assert_allclose(value, plain_value, rtol=RTOL)
+    np.testing.assert_allclose(grad_p, 2 * 0.2 * plain_p, rtol=RTOL)
+    np.testing.assert_allclose(grad_q, 2 * 0.8 * plain_q, rtol=RTOL)
+
+
+def test_free_nats_charge_only_the_kl_above_the_floor_and_fall_to_zero():
+    one = jnp.float32(1.0)
+    np.testing.assert_allclose(core.reward_function_objective(one, jnp.float32(0.5), 1.0, 2.0), -1)
+    np.testing.assert_allclose(core.reward_function_objective(one, jnp.float32(3.0), 1.0, 2.0), -2)
+    grad = jax.grad(lambda kl: core.reward_function_objective(one, kl, 1.0, 2.0))
+    assert float(grad(jnp.float32(0.5))) == 0.0 and float(grad(jnp.float32(3.0))) == -1.0
+    steps = jnp.asarray([0.0, 4000.0, 8000.0, 20000.0])
+    np.testing.assert_allclose(core.free_nats(steps, 2.0, 8000), [2.0, 1.0, 0.0, 0.0])
+    assert core.free_nats(steps, 0.0, 8000) == 0.0 and core.free_nats(steps, 2.0, 0) == 2.0

@@ -72,6 +72,7 @@ def make_problem(config: Config, env: Environment) -> objective.Problem:
         action_high=tuple(float(x) for x in env.action_high),
         kl_pessimism=config.reward.kl_pessimism,
         kl_estimator=config.reward.kl_estimator,
+        kl_balance=config.reward.kl_balance,
         latent_min_log_std=config.reward.latent_min_log_std,
         replay_recent=config.interaction.skills_per_phase,
         replay_recent_fraction=config.interaction.recent_fraction,

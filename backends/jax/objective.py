@@ -32,6 +32,7 @@ class Problem:
     action_high: tuple[float, ...]
     kl_pessimism: float
     kl_estimator: str
+    kl_balance: float = 0.5
     latent_min_log_std: float = core.LOG_STD_MIN
     replay_recent: int = 0
     replay_recent_fraction: float = 0.0
@@ -130,14 +131,23 @@ def latent_kl(problem: Problem, nets, a, s_n, obs_stats, cand) -> jax.Array:
     return core.gaussian_kl(mean_p, log_std_p, mean_q, log_std_q)
 
 
-def replay_kl(problem: Problem, nets, a_r, s_r, obs_stats, kl_noise, cand) -> jax.Array:
-    """Eq. 7's second term per replay transition, closed-form or the paper's one sample."""
-    if problem.kl_estimator != "one-sample":
-        return latent_kl(problem, nets, a_r, s_r, obs_stats, cand)
+def replay_kl(
+    problem: Problem, nets, a_r, s_r, obs_stats, kl_noise, cand, balanced: bool = False
+) -> jax.Array:
+    """Eq. 7's second term per replay transition, closed-form or the paper's one sample.
+
+    ``balanced``: the gradient is split between the latent model and the abstraction by
+    ``problem.kl_balance`` (:func:`backends.core.balanced_kl`); the value is the same.
+    """
     mean_p, log_std_p = latent_of_actions(problem, nets, a_r, cand)
     mean_q, log_std_q = latent_of_states(problem, nets, s_r, obs_stats, cand)
-    sample = mean_p + jnp.exp(log_std_p) * kl_noise
-    return core.gaussian_kl_one_sample(sample, mean_p, log_std_p, mean_q, log_std_q)
+    balance = problem.kl_balance if balanced else 0.5
+    if problem.kl_estimator != "one-sample":
+        p, kl_fn = (mean_p, log_std_p), core.gaussian_kl
+    else:
+        p = (mean_p + jnp.exp(log_std_p) * kl_noise, mean_p, log_std_p)
+        kl_fn = core.gaussian_kl_one_sample
+    return core.balanced_kl(kl_fn, p, (mean_q, log_std_q), balance, jax.lax.stop_gradient)
 
 
 def ensemble_std(values: jax.Array) -> jax.Array:
@@ -185,6 +195,7 @@ def reward_function_loss(
     kl_noise,
     cand,
     kl_weight=1.0,
+    free_nats=0.0,
 ):
     """Minus Eq. 7 for the latent model, abstraction and posterior; the skillset is held fixed.
 
@@ -193,8 +204,8 @@ def reward_function_loss(
     side = jnp.exp(log_side)
     a = problem.actions(theta, side * u)
     log_q = jnp.mean(posterior_log_prob(problem, nets, a, u, side, latent_noise, cand))
-    kl = jnp.mean(replay_kl(problem, nets, a_r, s_r, obs_stats, kl_noise, cand))
-    objective = core.reward_function_objective(log_q, kl, kl_weight)
+    kl = jnp.mean(replay_kl(problem, nets, a_r, s_r, obs_stats, kl_noise, cand, balanced=True))
+    objective = core.reward_function_objective(log_q, kl, kl_weight, free_nats)
     return -objective, {"log_q": log_q, "kl_replay": kl, "a": a}
 
 

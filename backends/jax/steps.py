@@ -42,6 +42,7 @@ def reward_function_step(
     latent_dim: int,
     skill_dim: int,
     kl_weight: jax.Array | float = 1.0,
+    free_nats: jax.Array | float = 0.0,
 ):
     """One Adam step of Eq. 7 on the reward networks and one of the KL critics' regression."""
     k_u, k_e, k_r, k_n, k_kr, k_kn = jax.random.split(key, 6)
@@ -57,6 +58,7 @@ def reward_function_step(
         return objective.reward_function_loss(
             problem, full, theta, log_side, u, latent_noise, a_r, s_r, obs_stats, kl_noise, cand,
             kl_weight,
+            free_nats,
         )
 
     (neg_j, terms), grads = jax.value_and_grad(loss, has_aux=True)(trainable)
@@ -122,12 +124,15 @@ def make_reward_round(problem: Problem, config, optimiser, kl_optimiser, n_steps
     """
     cand = jnp.zeros((CANDIDATE_FEATURES,))
     warmup = (config.reward.kl_warmup_steps, config.reward.kl_warmup_start)
+    free = (config.reward.kl_free_nats, config.reward.kl_free_steps)
 
     def reward_round(state: dict, key: jax.Array):
         def inner(carry, step_key):
             nets, opt_state = carry
             # optax.adam's state is (ScaleByAdamState, EmptyState); its count is the steps taken.
-            weight = core.kl_weight(opt_state[0][0].count.astype(jnp.float32), *warmup)
+            taken = opt_state[0][0].count.astype(jnp.float32)
+            weight = core.kl_weight(taken, *warmup)
+            free_nats = core.free_nats(taken, *free)
             nets, opt_state, metrics = reward_function_step(
                 problem,
                 optimiser,
@@ -144,6 +149,7 @@ def make_reward_round(problem: Problem, config, optimiser, kl_optimiser, n_steps
                 config.reward.latent_dim,
                 problem.skill_dim,
                 weight,
+                free_nats,
             )
             if warmup[0] > 0:
                 metrics = {**metrics, "kl_weight": weight}

@@ -85,6 +85,7 @@ def make_problem(
         action_high=torch.tensor(env.action_high, dtype=torch.float32, device=device),
         kl_pessimism=config.reward.kl_pessimism,
         kl_estimator=config.reward.kl_estimator,
+        kl_balance=config.reward.kl_balance,
         latent_min_log_std=config.reward.latent_min_log_std,
         replay_recent=config.interaction.skills_per_phase,
         replay_recent_fraction=config.interaction.recent_fraction,

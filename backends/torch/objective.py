@@ -37,6 +37,7 @@ class Problem:
     action_high: torch.Tensor
     kl_pessimism: float
     kl_estimator: str
+    kl_balance: float = 0.5
     latent_min_log_std: float = core.LOG_STD_MIN
     replay_recent: int = 0
     replay_recent_fraction: float = 0.0
@@ -146,14 +147,23 @@ def latent_kl(problem: Problem, nets, a, s_n, obs_stats, cand) -> torch.Tensor:
     return core.gaussian_kl(mean_p, log_std_p, mean_q, log_std_q)
 
 
-def replay_kl(problem: Problem, nets, a_r, s_r, obs_stats, kl_noise, cand) -> torch.Tensor:
-    """Eq. 7's second term per replay transition, closed-form or the paper's one sample."""
-    if problem.kl_estimator != "one-sample":
-        return latent_kl(problem, nets, a_r, s_r, obs_stats, cand)
+def replay_kl(
+    problem: Problem, nets, a_r, s_r, obs_stats, kl_noise, cand, balanced: bool = False
+) -> torch.Tensor:
+    """Eq. 7's second term per replay transition, closed-form or the paper's one sample.
+
+    ``balanced``: the gradient is split between the latent model and the abstraction by
+    ``problem.kl_balance`` (:func:`backends.core.balanced_kl`); the value is the same.
+    """
     mean_p, log_std_p = latent_of_actions(problem, nets, a_r, cand)
     mean_q, log_std_q = latent_of_states(problem, nets, s_r, obs_stats, cand)
-    sample = mean_p + torch.exp(log_std_p) * kl_noise
-    return core.gaussian_kl_one_sample(sample, mean_p, log_std_p, mean_q, log_std_q)
+    balance = problem.kl_balance if balanced else 0.5
+    if problem.kl_estimator != "one-sample":
+        p, kl_fn = (mean_p, log_std_p), core.gaussian_kl
+    else:
+        p = (mean_p + torch.exp(log_std_p) * kl_noise, mean_p, log_std_p)
+        kl_fn = core.gaussian_kl_one_sample
+    return core.balanced_kl(kl_fn, p, (mean_q, log_std_q), balance, torch.Tensor.detach)
 
 
 def ensemble_std(values: torch.Tensor) -> torch.Tensor:
@@ -197,7 +207,7 @@ def reward_function_terms(
     skillset is held fixed while its reward functions learn).
     """
     log_q = posterior_log_prob(problem, nets, a, u, side, latent_noise, cand)
-    kl = replay_kl(problem, nets, a_r, s_r, obs_stats, kl_noise, cand_r)
+    kl = replay_kl(problem, nets, a_r, s_r, obs_stats, kl_noise, cand_r, balanced=True)
     return log_q, kl
 
 

@@ -45,6 +45,7 @@ class RewardStep:
     schedule: optim.Schedule
     kl_schedule: optim.Schedule
     kl_warmup: tuple[int, float] = (0, 1.0)
+    kl_free: tuple[float, int] = (0.0, 0)
 
     def __call__(self, params, kl_params, opt, kl_opt, theta, log_side, replay_a, replay_s_n,
                  obs_stats, draws):
@@ -55,6 +56,7 @@ class RewardStep:
         a_r, s_r = replay_a[draws["replay"]], replay_s_n[draws["replay"]]
         # The steps this Adam has taken (optim's count), as JAX reads optax's count.
         weight = core.kl_weight(opt[0], *self.kl_warmup)
+        free_nats = core.free_nats(opt[0], *self.kl_free)
 
         def loss(trainable):
             nets = networks.unflatten(trainable, self.depths)
@@ -63,7 +65,10 @@ class RewardStep:
                 draws["kl_noise"], cand, cand,
             )
             log_q, kl = torch.mean(log_q), torch.mean(kl)
-            return -core.reward_function_objective(log_q, kl, weight), (log_q, kl)
+            objective_value = core.reward_function_objective(
+                log_q, kl, weight, free_nats
+            )
+            return -objective_value, (log_q, kl)
 
         grads, (neg_j, (log_q, kl)) = torch.func.grad_and_value(loss, has_aux=True)(params)
         params, opt = optim.step("adam", params, grads, opt, self.schedule)
@@ -107,6 +112,7 @@ class RewardFunctions:
                 optim.Schedule(config.reward.lr),
                 optim.Schedule(config.reward.kl_critic_lr),
                 (config.reward.kl_warmup_steps, config.reward.kl_warmup_start),
+                (config.reward.kl_free_nats, config.reward.kl_free_steps),
             )
         )
         self.opt = optim.init(networks.flatten(state.nets, self.names))
