@@ -128,8 +128,10 @@ def _root(
 def train(
     env: Annotated[
         str | None,
-        typer.Option(help="Environment (opeb envs list): a name, gym:ENV_ID[?key=value&...], "
-        "or package.module:factory."),
+        typer.Option(
+            help="Environment (opeb envs list): a name, gym:ENV_ID[?key=value&...], "
+            "or package.module:factory."
+        ),
     ] = None,
     backend: Annotated[str | None, typer.Option(help="jax or torch.")] = None,
     algo: Annotated[
@@ -155,6 +157,13 @@ def train(
             "per seed, one per CPU core at a time).",
         ),
     ] = None,
+    vectorise: Annotated[
+        bool,
+        typer.Option(
+            help="With --seeds: train the seeds in this one process, vmapped over a seed axis "
+            "(JAX backend, pathwise estimator).",
+        ),
+    ] = False,
     out: Annotated[
         Path | None, typer.Option(help="Run folder; default: runs/<env>-<estimator>-<time>.")
     ] = None,
@@ -210,6 +219,8 @@ def train(
     --process-id, or under torchrun; process 0 writes the run folder (opeb devices).
 
     --seeds trains every seed into --out/seed-N; --resume on such a folder resumes every seed.
+
+    --seeds with --vectorise trains them in one process on one seed axis (JAX, pathwise).
     """
     flags = (coordinator, num_processes, process_id)
     _allow_code([env] if env is not None else [], trust_env)
@@ -221,12 +232,25 @@ def train(
 
     if seeds is not None or (resume is not None and multi_seed.is_multi_seed(resume)):
         multi_seed.refuse_combinations(seeds=seeds, seed=seed, resume=resume, flags=flags)
-        options = dict(env=env, backend=backend, algo=algo, preset=preset,
-                       config_file=config_file, sets=sets or [], out=out, console=Console(),
-                       child_flags=["--tensorboard"] if tensorboard else [])
+        options = dict(
+            env=env,
+            backend=backend,
+            algo=algo,
+            preset=preset,
+            config_file=config_file,
+            sets=sets or [],
+            out=out,
+            console=Console(),
+            child_flags=["--tensorboard"] if tensorboard else [],
+            vectorise=vectorise,
+        )
         if resume is not None:
             return multi_seed.resume_seeds(resume, **options)
         return multi_seed.train_seeds(seeds, **options)
+    if vectorise:
+        raise ConfigError(
+            "--vectorise trains several seeds on one seed axis; give --seeds (e.g. --seeds 0-9)"
+        )
     if resume is not None:
         from opeb_cli.resume import plan_resume
 
@@ -308,8 +332,9 @@ def evaluate(
     from opeb_cli.eval_progress import reporter
 
     if seeds.is_multi_seed(checkpoint):
-        options = dict(samples=samples, seed=seed, as_json=as_json, dump=dump, backend=backend,
-                       fit=fit)
+        options = dict(
+            samples=samples, seed=seed, as_json=as_json, dump=dump, backend=backend, fit=fit
+        )
         seed_eval.evaluate_seeds(checkpoint, **options)
         return
 
@@ -328,27 +353,29 @@ def evaluate(
     with reporter(Console(stderr=True)) as progress:
         result, data = evaluation.evaluate(skillset, samples, seed, backend, settings, progress)
     counters = ckpt.counters
-    report = jsonable({
-        "nats": result.nats,
-        "stderr": result.stderr,
-        "exp_nats": result.exp_nats,
-        "h_z": result.h_z,
-        "h_z_given_sn": result.h_z_given_sn,
-        "skills_executed": counters.get("skills_executed"),
-        "primitive_steps": counters.get("primitive_steps"),
-        "train_seconds": counters.get("train_seconds"),
-        "backend": ckpt.meta.get("backend"),
-        "eval_backend": backend,
-        "devices": counters.get("devices"),
-        "env": skillset.env.name,
-        "seed": seed,
-        "samples": result.samples,
-        "checkpoint": str(path),
-        "fit": result.fit,
-        "fit_steps": result.fit_steps,
-        "best_step": result.best_step,
-        "provenance": provenance.provenance(),
-    })
+    report = jsonable(
+        {
+            "nats": result.nats,
+            "stderr": result.stderr,
+            "exp_nats": result.exp_nats,
+            "h_z": result.h_z,
+            "h_z_given_sn": result.h_z_given_sn,
+            "skills_executed": counters.get("skills_executed"),
+            "primitive_steps": counters.get("primitive_steps"),
+            "train_seconds": counters.get("train_seconds"),
+            "backend": ckpt.meta.get("backend"),
+            "eval_backend": backend,
+            "devices": counters.get("devices"),
+            "env": skillset.env.name,
+            "seed": seed,
+            "samples": result.samples,
+            "checkpoint": str(path),
+            "fit": result.fit,
+            "fit_steps": result.fit_steps,
+            "best_step": result.best_step,
+            "provenance": provenance.provenance(),
+        }
+    )
     try:
         refuse_if_training(path.parent, "eval.json is not written into it")
         (path.parent / "eval.json").write_text(json.dumps(report, indent=2) + "\n", "utf-8")
@@ -583,8 +610,11 @@ def envs_check(
     Console(width=max(Console().width, 120)).print(table)
     failed = [finding for finding in findings if finding.passed is False]
     if failed:
-        typer.echo(f"{name}: {len(failed)} of {len(findings)} checks failed; first: "
-                   f"{failed[0].check}: {failed[0].detail}", err=True)
+        typer.echo(
+            f"{name}: {len(failed)} of {len(findings)} checks failed; first: "
+            f"{failed[0].check}: {failed[0].detail}",
+            err=True,
+        )
         raise typer.Exit(1)
     typer.echo(f"{name}: all {len(findings)} checks passed")
 

@@ -53,7 +53,7 @@ from rich.table import Table
 
 import environments
 from environments import plugins
-from opeb_cli import preflight, run_lock
+from opeb_cli import preflight, run_lock, stacked_seeds
 from opeb_cli.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from opeb_cli.config import Config
 from opeb_cli.resolve import (
@@ -63,7 +63,7 @@ from opeb_cli.resolve import (
     parse_sets,
     read_config_file,
 )
-from opeb_cli.resume import resumed_config, write_atomically
+from opeb_cli.resume import ResumePlan, resumed_config, write_atomically
 from opeb_cli.training import (
     CHECKPOINT_NAME,
     RunDirError,
@@ -77,6 +77,7 @@ MANIFEST = "seeds.json"
 FORMAT = "opeb-seeds"
 VERSION = 1
 SHARED_CONFIG = "config.yaml"
+VECTORISE = "vectorise"  # seeds.json: true when the seeds train on one seed axis
 LOGS = "logs"
 MAX_SEEDS = 1000
 MAX_SEED = 2**32 - 1
@@ -244,8 +245,13 @@ def train_seeds(
     out: Path | None,
     console: Console,
     child_flags: Sequence[str] = (),
+    vectorise: bool = False,
 ) -> None:
-    """``opeb train --seeds``: check everything, write ``RUN``'s files, train every seed."""
+    """``opeb train --seeds``: check everything, write ``RUN``'s files, train every seed.
+
+    ``vectorise``: train the seeds in this process on one seed axis (:mod:`opeb_cli.stacked_seeds`)
+    instead of one process per seed.
+    """
     import backends
     from opeb_cli.algos import check_backend
     from opeb_cli.resolve import resolve_config
@@ -256,11 +262,24 @@ def train_seeds(
     preflight.check_fits(config, environments.get_environment(config.env))
     backends.get_backend(config.backend).check()
     _refuse_distributed_environment(config.backend)
+    if vectorise:
+        stacked_seeds.check_supported(config)
     run = out if out is not None else default_run_dir(config)
     passed_on = [*_trust_args(config.env), *child_flags]  # added to every seed's opeb train
     with make_run_dir(run, config):  # RUN/config.yaml is the shared config; one parent per RUN
-        manifest = {"format": FORMAT, "version": VERSION, "seeds": seeds}
+        manifest: dict[str, Any] = {"format": FORMAT, "version": VERSION, "seeds": seeds}
+        if vectorise:
+            manifest[VECTORISE] = True
         (run / MANIFEST).write_text(json.dumps(manifest) + "\n", "utf-8")
+        if vectorise:
+            plans = [
+                stacked_seeds.SeedPlan(seed, seed_dir(run, seed), _seed_config(run, seed))
+                for seed in seeds
+            ]
+            _say(console, f"training seeds {seeds_text} ({len(seeds)}) of {config.env} into "
+                          f"{run}, in this process on one seed axis")  # fmt: skip
+            stacked_seeds.train_stacked(plans, run, console, "--tensorboard" in child_flags)
+            return
         total = config.budget.updates
         jobs = [
             Job(seed, seed_dir(run, seed), [*_fresh_args(run, seed), *passed_on], total)
@@ -278,6 +297,22 @@ def _trust_args(env: str) -> list[str]:
     environments.get_environment(env)  # UntrustedEnvironmentError here, before any seed starts
     needs_code = plugins.module_to_import(plugins.parse_spec(env).base) is not None
     return ["--trust-env"] if needs_code else []
+
+
+def _seed_config(run: Path, seed: int) -> Config:
+    """The config a seed's own ``opeb train --config RUN/config.yaml --seed N`` would train."""
+    from opeb_cli.resolve import resolve_config
+
+    return resolve_config(None, None, run / SHARED_CONFIG, [], seed, None, None)
+
+
+def manifest_vectorises(run: Path) -> bool:
+    """Whether ``run/seeds.json`` says its seeds were trained on one seed axis."""
+    try:
+        data = json.loads((run / MANIFEST).read_text("utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return isinstance(data, dict) and data.get(VECTORISE) is True
 
 
 def _fresh_args(run: Path, seed: int) -> list[str]:
@@ -313,8 +348,10 @@ def _leftovers(folder: Path) -> list[Path]:
         partial = path.name.startswith(".tmp-") and path.is_file()
         if path.name in UNSTARTED or partial:
             found.append(path)
-        elif path == kept and path.is_dir() and all(
-            inner.name.startswith(".tmp-") for inner in path.iterdir()
+        elif (
+            path == kept
+            and path.is_dir()
+            and all(inner.name.startswith(".tmp-") for inner in path.iterdir())
         ):
             found += [*path.iterdir(), path]
         else:
@@ -345,8 +382,13 @@ def resume_seeds(
     out: Path | None,
     console: Console,
     child_flags: Sequence[str] = (),
+    vectorise: bool = False,
 ) -> None:
-    """``opeb train --resume RUN`` on a multi-seed folder: resume or start every unfinished seed."""
+    """``opeb train --resume RUN`` on a multi-seed folder: resume or start every unfinished seed.
+
+    The seeds train on one seed axis with ``vectorise``, or when ``seeds.json`` says they did
+    (then, where the resumed config cannot, one process per seed, with a note).
+    """
     from opeb_cli.algos import check_backend
     from opeb_cli.resume import plan_resume
 
@@ -372,8 +414,17 @@ def resume_seeds(
         raise ConfigError(f"--env {env}: the seeds of {str(run)!r} train {shared.env!r}")
     updated = resumed_config(shared, sets, {"backend": backend} if backend is not None else {})
     check_backend(updated)
+    if vectorise:
+        stacked_seeds.check_supported(updated)
+    elif manifest_vectorises(run):
+        reason = stacked_seeds.refusal(updated)
+        vectorise = reason is None
+        if reason is not None:
+            _say(console, f"note: the seeds trained on one seed axis; now {reason}, so each "
+                          "trains in its own process")  # fmt: skip
     passed_on = [*_trust_args(updated.env), *child_flags]  # added to every seed's opeb train
     jobs: list[Job] = []
+    plans: dict[int, ResumePlan] = {}
     complete: list[int] = []
     leftovers: list[Path] = []
     for seed in seeds:
@@ -397,6 +448,7 @@ def resume_seeds(
         args += ["--backend", backend] if backend is not None else []
         args += passed_on
         jobs.append(Job(seed, folder, args, plan.config.budget.updates))
+        plans[seed] = plan
     if not jobs:
         raise ConfigError(
             f"every seed of {str(run)!r} already has its whole budget; extend them with "
@@ -417,7 +469,16 @@ def resume_seeds(
         if complete:
             _say(console, f"seeds already complete, left as they are: {_listing(complete)}")
         _say(console, f"resuming {len(jobs)} seed(s) of {run}: {_listing([j.seed for j in jobs])}")
-        run_jobs(jobs, run, console)
+        if not vectorise:
+            run_jobs(jobs, run, console)
+            return
+        stacked = [
+            stacked_seeds.SeedPlan(job.seed, job.folder, plans[job.seed].config, plans[job.seed])
+            if job.seed in plans
+            else stacked_seeds.SeedPlan(job.seed, job.folder, _seed_config(run, job.seed))
+            for job in jobs
+        ]
+        stacked_seeds.train_stacked(stacked, run, console, "--tensorboard" in child_flags)
 
 
 def _listing(seeds: list[int]) -> str:
