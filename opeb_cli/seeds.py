@@ -1,4 +1,4 @@
-"""``opeb train --seeds``: many training seeds in one command, one process per seed.
+"""``opeb train --seeds``: many training seeds in one command, one process per seed (or one).
 
 ``opeb train --seeds 0-9`` (also ``0,3,7`` and mixtures such as ``0-2,5``) trains each seed into
 ``RUN/seed-N/``, a normal run folder that every other command accepts (``opeb eval``, ``opeb
@@ -27,7 +27,15 @@ one without (never started, or killed before its first checkpoint) is trained fr
 ``--set budget.*``, ``logging.*`` and ``--backend`` apply to every seed (and to ``config.yaml``);
 any other change is refused, as for one run.
 
-The JAX backend is not vectorised over a seed axis here: each seed is a separate process.
+``--vectorise`` (JAX backend, ``pathwise`` OPEB, an environment that runs under ``jit``) trains
+the seeds in this one process instead, every step ``jax.vmap``-ed over a seed axis
+(:mod:`opeb_cli.stacked_seeds`), into the same ``RUN/seed-N/`` folders; ``seeds.json`` then says
+``"vectorise": true`` and ``opeb train --resume RUN`` resumes the seeds that way too (or, where
+the resumed config cannot be stacked, e.g. ``--backend torch``, one process per seed, with a
+note). ``--vectorise`` with anything that cannot be stacked (torch, the per-parameter estimator,
+a baseline, a host-only Gymnasium environment) is refused with one line before anything is
+written. It is not the default: see ``docs/evaluation.md`` for how it compares on 2 cores
+(``benchmarks/seeds_speed.py``).
 """
 
 from __future__ import annotations
@@ -259,11 +267,11 @@ def train_seeds(
     seeds = parse_seeds(seeds_text)
     config = resolve_config(env, preset, config_file, sets, seeds[0], backend, algo)
     check_backend(config)
+    if vectorise:
+        stacked_seeds.check_supported(config)
     preflight.check_fits(config, environments.get_environment(config.env))
     backends.get_backend(config.backend).check()
     _refuse_distributed_environment(config.backend)
-    if vectorise:
-        stacked_seeds.check_supported(config)
     run = out if out is not None else default_run_dir(config)
     passed_on = [*_trust_args(config.env), *child_flags]  # added to every seed's opeb train
     with make_run_dir(run, config):  # RUN/config.yaml is the shared config; one parent per RUN

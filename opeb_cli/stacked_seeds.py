@@ -133,8 +133,8 @@ def train_stacked(plans: list[SeedPlan], run: Path, console: Console, tensorboar
     state = {plan.seed: "waiting" for plan in plans}
     failures: dict[int, str] = {}
 
-    def group_key(plan: SeedPlan) -> tuple[int, int]:
-        return plan.updates, plan.config.budget.updates
+    def group_key(plan: SeedPlan) -> tuple[bool, int, int]:
+        return plan.resume is not None, plan.updates, plan.config.budget.updates
 
     groups = [list(g) for _, g in itertools.groupby(sorted(plans, key=group_key), group_key)]
     try:
@@ -184,6 +184,7 @@ def _train_group(
             state[plan.seed] = "training"
         live = _live(console, group, shown, state)
         stack = SeedStack(learners)
+        del learners  # the stack holds the states now
         try:
             with live if live is not None else ExitStack():
                 outcomes = run_seed_loop(
