@@ -34,8 +34,12 @@ the seeds in this one process instead, every step ``jax.vmap``-ed over a seed ax
 the resumed config cannot be stacked, e.g. ``--backend torch``, one process per seed, with a
 note). ``--vectorise`` with anything that cannot be stacked (torch, the per-parameter estimator,
 a baseline, a host-only Gymnasium environment) is refused with one line before anything is
-written. It is not the default: see ``docs/evaluation.md`` for how it compares on 2 cores
-(``benchmarks/seeds_speed.py``).
+written. It is not the default. Measured with ``python benchmarks/seeds_speed.py`` (four-rooms,
+100 updates, on 2 cores loaded by other trainings), the vectorised command took 1.93 (2 seeds)
+and 1.83 (4 seeds) times less wall time than the processes, because it compiles once; but once
+compiled the processes trained 2.1 to 2.5 times as many seed-updates per second (the stack runs
+on about one core), so for the presets' 2,000 updates one process per core is faster
+(``docs/evaluation.md``).
 """
 
 from __future__ import annotations

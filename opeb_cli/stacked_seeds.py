@@ -173,6 +173,8 @@ def _train_group(
         for plan in group:
             hooks.append(_open_seed(plan, run, tensorboard, shown[plan.seed], opened))
         stop.hooks = hooks
+        for seed_hooks in hooks if stop.count else []:  # a signal while the folders were made
+            seed_hooks.interrupt(stop.signum, None)
         learners = []
         for plan, seed_hooks in zip(group, hooks):
             learner = Learner(plan.config)
