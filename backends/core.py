@@ -282,3 +282,61 @@ def policy_actions(
     mid = 0.5 * (action_high + action_low)
     half = 0.5 * (action_high - action_low)
     return xp.clip(mid + half * xp.tanh(out), action_low, action_high)
+
+
+# The paper estimator's bandit critics and inner actor (backends/*/paper.py), in normalised
+# coordinates: ``vx = (theta~_i - theta_i) / noise`` and ``vl = (log l~ - log l) / side noise``
+# around the current skillset, re-centred exactly whenever the skillset moves.
+
+INNER_CRITIC_FEATURES = 4
+OUTER_CRITIC_FEATURES = 3
+
+
+def inner_critic_features(vx: Array, vl: Array) -> Array:
+    """``[1, vx, vl, vx vl]`` (last axis): the inner critic ``Q_kappa_i`` is the bilinear
+    function ``features @ kappa_i`` of its noisy parameter and the noisy log side.
+
+    No squared terms: in an antithetic block ``vx^2`` and ``vl^2`` are the same for every
+    candidate, so their coefficients would only be told apart from the level by the level's
+    noise between steps, and each re-centring would carry that noise into the slopes.
+    """
+    xp = array_namespace(vx, vl)
+    return xp.stack([xp.ones_like(vx), vx, vl, vx * vl], axis=-1)
+
+
+def recentre_inner_critic(kappa: Array, dx: Array, dl: Array) -> Array:
+    """``kappa`` ``[..., 4]`` of the same function around a centre moved by ``(dx, dl)``
+    (normalised units, per copy): ``Q_new(v) = Q_old(v + (dx, dl))`` exactly."""
+    xp = array_namespace(kappa)
+    k0, k1, k2, k3 = (kappa[..., j] for j in range(INNER_CRITIC_FEATURES))
+    value = k0 + k1 * dx + k2 * dl + k3 * dx * dl
+    return xp.stack([value, k1 + k3 * dl, k2 + k3 * dx, k3], axis=-1)
+
+
+def outer_critic_features(vl: Array) -> Array:
+    """``[1, vl, vl^2]``: the outer critic ``Q_nu`` is the quadratic ``features @ nu``."""
+    xp = array_namespace(vl)
+    return xp.stack([xp.ones_like(vl), vl, vl * vl], axis=-1)
+
+
+def recentre_outer_critic(nu: Array, dl: Array) -> Array:
+    """``nu`` ``[3]`` of the same quadratic around a centre moved by ``dl``: exact."""
+    xp = array_namespace(nu)
+    return xp.stack([nu[0] + nu[1] * dl + nu[2] * dl * dl, nu[1] + 2.0 * nu[2] * dl, nu[2]])
+
+
+def inner_actor(base: Array, slope: Array, log_side: Array, log_side_ref: float) -> Array:
+    """``f_lambda(s0, l) = base + slope (log l - log l_ref)``: the inner actor with one start
+    state, a linear network of ``log l`` (``log_side`` broadcasts against the last axis)."""
+    return base + slope * (log_side - log_side_ref)
+
+
+def nlms_step(coef: Array, features: Array, targets: Array, lr: float) -> Array:
+    """One normalised least-mean-squares step of the fit ``features @ coef ~ targets``.
+
+    The step is divided by the rows' summed squared feature norm, so it is stable for any
+    ``0 < lr < 2`` however large a candidate's squared features are.
+    """
+    xp = array_namespace(coef, features, targets)
+    residual = features @ coef - targets
+    return coef - lr * (residual @ features) / (xp.sum(features * features) + 1e-12)

@@ -256,6 +256,62 @@ class PerParameterConfig(_Section):
     )
 
 
+class PaperConfig(_Section):
+    """The ``paper`` estimator (appendices C and D): nested bandit actor-critics and persistent
+    parameter-specific reward functions. ``policy.lr`` steps the inner actor ``f_lambda``,
+    ``skill_side.lr`` the outer actor ``f_psi`` and ``skill_side.noise`` is the std of ``log l~``.
+    """
+
+    noise: float = Field(
+        0.05, gt=0, description="Std of the noisy i-th parameter theta~_i around f_lambda(l~)_i."
+    )
+    candidates: int = Field(
+        1,
+        ge=1,
+        le=MAX_MEMBERS,
+        description="Antithetic candidate blocks per copy per step (4 candidates each when the "
+        "skill side is learned: +-theta~_i x +-log l~; else 2).",
+    )
+    inner_steps: int = Field(
+        10,
+        ge=1,
+        le=MAX_MEMBERS,
+        description="Eq.-7 steps of each persistent copy per update (one candidate block each).",
+    )
+    batch: int = Field(
+        32, ge=1, le=MAX_BATCH, description="Skills and replay transitions per copy per step."
+    )
+    copy_lr: float = Field(
+        2e-3,
+        ge=0,
+        description="Adam step size of the persistent copies' p_eta, p_alpha, q_phi, "
+        "Q_KL (0 keeps them at their initial values).",
+    )
+    critic_lr: float = Field(
+        0.5,
+        gt=0,
+        lt=2,
+        description="Normalised (NLMS) step of each inner critic Q_kappa_i on its candidates' "
+        "rewards.",
+    )
+    outer_critic_lr: float = Field(
+        0.5, gt=0, lt=2, description="Normalised (NLMS) step of the outer critic Q_nu."
+    )
+    outer_candidates: int = Field(
+        8,
+        ge=1,
+        le=MAX_MEMBERS,
+        description="Antithetic pairs of log l~ per update on which Q_nu is fitted to the inner "
+        "critics' value at f_lambda(l~).",
+    )
+    outer_steps: int = Field(5, ge=1, le=MAX_MEMBERS, description="SGD steps of Q_nu per update.")
+    l_conditioned: bool = Field(
+        True,
+        description="f_lambda(l) = base + slope x (log l - log skill_side.initial); false keeps "
+        "slope at 0 (a free theta that a change of l does not move).",
+    )
+
+
 class VicConfig(_Section):
     """Variational Intrinsic Control (Gregor et al. 2016), open-loop: skills from the fixed cube."""
 
@@ -383,7 +439,7 @@ class Config(_Section):
         "opeb",
         description="Learning algorithm: opeb, or a baseline (eb, vic, gcrl; JAX backend only).",
     )
-    estimator: Literal["pathwise", "per-parameter"] = Field(
+    estimator: Literal["pathwise", "per-parameter", "paper"] = Field(
         "pathwise", description="How the skillset's gradient is estimated (see algorithm.md)."
     )
     seed: int = Field(
@@ -395,6 +451,7 @@ class Config(_Section):
     skill_side: SkillSideConfig = SkillSideConfig()
     reward: RewardConfig = RewardConfig()
     per_parameter: PerParameterConfig = PerParameterConfig()
+    paper: PaperConfig = PaperConfig()
     eb: EbConfig = EbConfig()
     vic: VicConfig = VicConfig()
     gcrl: GcrlConfig = GcrlConfig()
@@ -406,6 +463,7 @@ class Config(_Section):
             "opeb": [
                 (self.reward.inner_steps, "reward.inner_steps"),
                 (self.per_parameter.inner_steps, "per_parameter.inner_steps"),
+                (self.paper.inner_steps, "paper.inner_steps"),
             ],
             "eb": [(self.eb.shared_steps, "eb.shared_steps")],
             "vic": [(self.vic.posterior_steps, "vic.posterior_steps")],
@@ -421,6 +479,17 @@ class Config(_Section):
         return self
 
     @model_validator(mode="after")
+    def _paper_settings_are_its_own(self) -> Config:
+        if self.estimator != "paper":
+            return self
+        if self.algo != "opeb":
+            raise ValueError(
+                f"estimator paper is OPEB's; the {self.algo} baseline does not read it (use "
+                "algo opeb, or an estimator of another preset)"
+            )
+        return self
+
+    @model_validator(mode="after")
     def _exploration_is_opeb_only(self) -> Config:
         if self.algo != "opeb" and self.interaction.explore_scale > 0:
             raise ValueError(
@@ -428,6 +497,27 @@ class Config(_Section):
                 "baseline executes its own skills (set it to 0)"
             )
         return self
+
+
+PATHWISE_ONLY = ("steps_per_update", "batch")  # policy.* keys only the pathwise estimator reads
+
+
+def others_settings(layer: dict[str, Any]) -> list[tuple[str, str]]:
+    """The keys a user's merged config layer sets that only another estimator than ``paper``
+    reads, with that estimator: every ``per_parameter.*`` (per-parameter), and
+    ``policy.steps_per_update`` and ``policy.batch`` (pathwise).
+
+    Read from the user's input, not from a :class:`Config`: a config written into a checkpoint
+    holds every key, so only the layers the user gave say what was asked for.
+    """
+    found: list[tuple[str, str]] = []
+    per_parameter = layer.get("per_parameter")
+    if isinstance(per_parameter, dict):
+        found += [(f"per_parameter.{name}", "per-parameter") for name in sorted(per_parameter)]
+    policy = layer.get("policy")
+    if isinstance(policy, dict):
+        found += [(f"policy.{name}", "pathwise") for name in PATHWISE_ONLY if name in policy]
+    return found
 
 
 def policy_sizes(config: Config, obs_dim: int, skill_dim: int, action_dim: int) -> list[int]:

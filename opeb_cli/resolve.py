@@ -19,7 +19,7 @@ from pydantic import BaseModel, ValidationError
 import environments
 import presets
 from environments import plugins, safe_yaml
-from opeb_cli.config import Config
+from opeb_cli.config import Config, others_settings
 
 
 class ConfigError(ValueError):
@@ -55,9 +55,7 @@ def parse_sets(sets: list[str]) -> dict[str, Any]:
         key, equals, text = item.partition("=")
         parts = key.strip().split(".")
         if not equals or not all(parts):
-            raise ConfigError(
-                f"--set {quote(item)}: expected key.path=value, e.g. reward.batch=64"
-            )
+            raise ConfigError(f"--set {quote(item)}: expected key.path=value, e.g. reward.batch=64")
         try:
             value = safe_yaml.load(text)
         except safe_yaml.YamlError as error:
@@ -85,8 +83,7 @@ def read_config_file(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{where} is not a regular file")
     if info.st_size > safe_yaml.MAX_TEXT:
         raise ConfigError(
-            f"{where} is {info.st_size:,} bytes; a config file holds at most "
-            f"{safe_yaml.MAX_TEXT:,}"
+            f"{where} is {info.st_size:,} bytes; a config file holds at most {safe_yaml.MAX_TEXT:,}"
         )
     try:
         with path.open("r", encoding="utf-8") as stream:
@@ -138,6 +135,7 @@ def resolve_config(
         config = Config.model_validate(merged)
     except ValidationError as error:
         raise ConfigError(describe_validation_error(error)) from None
+    check_paper_settings(config, merged)
     try:
         config = config.model_copy(update={"env": environments.canonical(config.env)})
         environments.get_environment(config.env)
@@ -146,16 +144,32 @@ def resolve_config(
     return config
 
 
+def check_paper_settings(config: Config, merged: dict[str, Any]) -> None:
+    """Refuse (one line) ``estimator: paper`` given with a setting only another estimator reads."""
+    if config.estimator != "paper":
+        return
+    foreign = others_settings(merged)
+    if foreign:
+        key, owner = foreign[0]
+        more = f" (and {len(foreign) - 1} more)" if len(foreign) > 1 else ""
+        raise ConfigError(
+            f"config key {key!r} is read only by the {owner} estimator, not by estimator paper"
+            f"{more}; drop it, or start from a *-paper preset"
+        )
+
+
 def default_preset(env: str) -> str | None:
     """The preset of environment ``env``: the one named after it, else the one whose ``env``
-    names the same environment (its ``?options`` aside) and is not a ``-per-parameter`` variant."""
+    names the same environment (its ``?options`` aside) and is not a ``-per-parameter`` or
+    ``-paper`` variant."""
     if env in presets.names():
         return env
     base = _env_base(env)
     for name in presets.names():
         raw = presets.load(name)
         other = raw.get("env") if isinstance(raw, dict) else None
-        if not name.endswith("-per-parameter") and isinstance(other, str):
+        variant = name.endswith("-per-parameter") or name.endswith("-paper")
+        if not variant and isinstance(other, str):
             if base is not None and _env_base(other) == base:
                 return name
     return None

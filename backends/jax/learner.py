@@ -39,6 +39,8 @@ from opeb_cli.config import (
     policy_start_input,
 )
 
+COPIES_ESTIMATORS = ("per-parameter", "paper")  # the estimators with a copies axis
+
 
 class NonFiniteTrainingError(FloatingPointError):
     """A loss, parameter or environment output became NaN or infinite."""
@@ -52,11 +54,11 @@ def describe_devices() -> str:
 
 def copies_mesh(config: Config, devices: list[Any] | None = None) -> sharding.CopiesMesh | None:
     """The mesh the per-parameter copies are spread over: ``devices`` (default: all visible
-    devices) when there are several; ``None`` with one device, and for the pathwise estimator,
-    which has no copies axis (every process then computes the same update on its first
-    device)."""
+    devices) when there are several (per-parameter and paper estimators); ``None`` with one
+    device, and for the pathwise estimator, which has no copies axis (every process then
+    computes the same update on its first device)."""
     devices = jax.devices() if devices is None else devices
-    if config.estimator != "per-parameter" or len(devices) == 1:
+    if config.estimator not in COPIES_ESTIMATORS or len(devices) == 1:
         return None
     return sharding.CopiesMesh.over(devices)
 
@@ -127,6 +129,10 @@ class Learner:
         self.mesh = copies_mesh(config, devices)
         if config.estimator == "pathwise":
             self.update, init_opt = pathwise.make_update(self.problem, config)
+        elif config.estimator == "paper":
+            from backends.jax import paper
+
+            self.update, init_opt = paper.make_update(self.problem, config, self.mesh)
         else:
             from backends.jax import per_parameter
 

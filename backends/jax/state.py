@@ -7,8 +7,9 @@ its parts joined by dots and made framework-neutral by four rules:
 - a position in an optax ``chain`` is named by the kind of its state: ``adam`` for
   ``ScaleByAdamState`` (fields ``count``, ``mu``, ``nu``), ``schedule`` for
   ``ScaleByScheduleState`` (field ``count``), any other ``ScaleByXState`` as ``x`` in snake case;
-- the two halves of ``reward_opt`` are ``networks`` (latent model, abstraction, posterior) and
-  ``kl_critic``, those of ``obs_stats`` ``mean`` and ``std``;
+- the two halves of ``reward_opt`` (and of the paper estimator's ``copies_opt``) are ``networks``
+  (latent model, abstraction, posterior) and ``kl_critic``, those of ``obs_stats`` ``mean`` and
+  ``std``;
 - the parameters keep the names everything outside training reads (:mod:`opeb_cli.skillset`):
   ``theta`` is ``policy.theta``, ``log_side`` is ``skill_side.log_side``, ``nets.<net>...`` is
   ``reward.<net>...``, ``obs_stats.mean``/``.std`` are ``reward.obs_mean``/``.obs_std``, and
@@ -32,7 +33,11 @@ from jax.tree_util import DictKey, GetAttrKey, SequenceKey
 
 from opeb_cli.checkpoint import RNG_KEY, CheckpointError
 
-TUPLE_LABELS = {"obs_stats": ("mean", "std"), "reward_opt": ("networks", "kl_critic")}
+TUPLE_LABELS = {
+    "obs_stats": ("mean", "std"),
+    "reward_opt": ("networks", "kl_critic"),
+    "copies_opt": ("networks", "kl_critic"),  # the paper estimator's persistent copies
+}
 LAYER_LABELS = ("weight", "bias")
 RENAMED = {
     "theta": "policy.theta",
