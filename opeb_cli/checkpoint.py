@@ -36,6 +36,12 @@ The rest of the learner state, which ``opeb train --resume`` needs (``state.*``)
 
 - ``state.kappa`` ``[n_theta + 1, 3]`` (per-parameter estimator only): each copy's inner critic
   ``(k0, k1, k2)``, the skill side's last.
+- the paper estimator's own (:mod:`backends.jax.paper`): ``state.lambda.base`` and
+  ``state.lambda.slope`` ``[n_theta]`` (the inner actor; ``policy_opt``'s moments are
+  ``mu.base`` ... for it), ``state.copies.<net>.<i>.weight`` ... (the persistent copies,
+  ``[n_theta, ...]``), ``state.copies_opt.networks...`` and ``state.copies_opt.kl_critic...``
+  (their Adam states), ``state.kappa`` ``[n_theta, 4]`` (the inner critics) and ``state.nu``
+  ``[3]`` (the outer critic).
 
 The JAX backend derives these names from the key paths of its state pytree
 (:mod:`backends.jax.state`); another backend that writes and reads the same names and shapes can
@@ -270,7 +276,7 @@ def size_bound(meta: Any) -> int | None:
 
     Generous by design: four times the replay buffer, plus 16 bytes (a value, two optimiser
     moments and room to spare) per scalar of every network, once per policy parameter for the
-    per-parameter estimator (its parameter-specific copies), plus 64 MiB.
+    per-parameter and paper estimators (their parameter-specific copies), plus 64 MiB.
     """
     if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
         return None
@@ -286,6 +292,6 @@ def size_bound(meta: Any) -> int | None:
         return None
     replay = config.interaction.replay_capacity * (2 * env.obs_dim + env.action_dim) * 4
     copies = 1
-    if config.estimator == "per-parameter":
+    if config.estimator in ("per-parameter", "paper"):
         copies += count_parameters(policy_sizes_of(config, env))
     return (64 << 20) + 4 * replay + 16 * copies * network_scalars(config, env)

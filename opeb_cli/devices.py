@@ -69,8 +69,7 @@ def torch_report() -> DeviceReport:
         group = "gloo"
         devices = [f"cpu (rank {rank})" for rank in range(world)]
         where = (
-            "the torch learner's tensors are on the CPU, one thread per rank "
-            "(OPEB_TORCH_THREADS)"
+            "the torch learner's tensors are on the CPU, one thread per rank (OPEB_TORCH_THREADS)"
         )
         if gpus:
             where += f"; {gpus} CUDA device(s) visible, not used ({DEVICE_VARIABLE})"
@@ -83,11 +82,13 @@ def torch_report() -> DeviceReport:
 
 
 def copies_of(config: Config) -> int | None:
-    """The parameter-specific copies of ``config`` (``|theta| + 1``), ``None`` for pathwise."""
-    if config.estimator != "per-parameter":
+    """The parameter-specific copies of ``config`` (``|theta| + 1`` for per-parameter, ``|theta|``
+    for paper), ``None`` for pathwise."""
+    if config.estimator not in ("per-parameter", "paper"):
         return None
     env = environments.get_environment(config.env)
-    return count_parameters(policy_sizes_of(config, env)) + 1
+    n_theta = count_parameters(policy_sizes_of(config, env))
+    return n_theta + 1 if config.estimator == "per-parameter" else n_theta
 
 
 def split_lines(config: Config, preset: str, parts: int, part_name: str) -> list[str]:
@@ -100,9 +101,14 @@ def split_lines(config: Config, preset: str, parts: int, part_name: str) -> list
             "do not make it faster",
         ]
     padded = padded_copies(copies, parts)
+    what = (
+        "one per policy parameter"
+        if config.estimator == "paper"
+        else f"{copies - 1:,} policy parameters + the skill side"
+    )
     lines = [
-        f"preset {preset}: {copies:,} copies ({copies - 1:,} policy parameters + the skill "
-        f"side) over {parts} {part_name}{'s' if parts != 1 else ''}"
+        f"preset {preset}: {copies:,} copies ({what}) over {parts} "
+        f"{part_name}{'s' if parts != 1 else ''}"
     ]
     if padded != copies:
         lines.append(

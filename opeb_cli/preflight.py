@@ -77,6 +77,20 @@ def estimate(config: Config, env: Any) -> dict[str, int]:
         parts["per_parameter.* x |theta| (the parameter-specific copies)"] = (
             copies * per_copy * FLOAT
         )
+    if config.algo == "opeb" and config.estimator == "paper":
+        candidates = 4 if config.skill_side.learn else 2
+        per_copy = (
+            candidates
+            * config.paper.candidates
+            * config.paper.batch
+            * reward_width
+            * NETWORKS
+            * ACTIVATION_COPIES
+            + NETWORKS * reward_parameters * PARAMETER_COPIES
+        )
+        parts["paper.* x |theta| (the persistent parameter-specific copies)"] = (
+            count_parameters(policy_sizes) * per_copy * FLOAT
+        )
     return parts
 
 

@@ -183,6 +183,8 @@ def test_every_preset_builds_every_baseline() -> None:
     from opeb_cli.resolve import resolve_config
 
     for preset in presets.names():
+        if presets.load(preset).get("estimator") == "paper":
+            continue  # OPEB's own estimator: a baseline refuses it (test_paper_estimator_cli)
         for algo in BASELINES:
             config = resolve_config(None, preset, None, [], None, "jax", algo)
             algorithm = make_algorithm(config)

@@ -174,7 +174,7 @@ def test_quick_eval_hook_scores_the_skillset_in_the_arrays(
         (["--set", "reward.batch=many"], ["'reward.batch'", "valid integer"]),
         (["--set", "reward.batch=0"], ["'reward.batch'", "greater than or equal to 1"]),
         (["--set", "reward.batch"], ["expected key.path=value"]),
-        (["--set", "estimator=magic"], ["'estimator'", "'pathwise' or 'per-parameter'"]),
+        (["--set", "estimator=magic"], ["'estimator'", "'pathwise', 'per-parameter' or 'paper'"]),
         (["--seed", "-1"], ["'seed'", "greater than or equal to 0"]),
         (["--config", "missing.yaml"], ["config file 'missing.yaml' does not exist"]),
     ],

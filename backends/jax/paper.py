@@ -116,7 +116,7 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
             return neg_j, core.reward(h_z, terms["log_q"], penalty)
 
         def loss(params):
-            losses, rewards = jax.vmap(lambda t, s, x: candidate_terms(params, t, s, x))(th, ls, vx)
+            losses, rewards = jax.vmap(lambda t, s: candidate_terms(params, t, s))(th, ls)
             return jnp.mean(losses), rewards
 
         (_, rewards), grads = jax.value_and_grad(loss, has_aux=True)(trainable)
@@ -260,7 +260,6 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
             state["theta"],
             state["kappa"],
         )
-        g_theta = kappa[:, 1] / sigma  # d/d theta of sum_i Q_kappa_i at the greedy skillset
         reference = pathwise_gradient(state, k_path)
 
         # Inner actor: ascend J(lambda), averaged over l and log l +- side noise.
@@ -273,6 +272,7 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
             return jnp.mean(jnp.sum(values, axis=-1))
 
         g_lam = jax.grad(objective_j)(lam)
+        g_theta = g_lam["base"]  # the estimate of dR/dtheta the inner actor follows
         if not pc.l_conditioned:
             g_lam = {**g_lam, "slope": jnp.zeros_like(g_lam["slope"])}
         neg = jax.tree_util.tree_map(jnp.negative, g_lam)

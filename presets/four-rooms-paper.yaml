@@ -1,0 +1,40 @@
+# four-rooms, the paper estimator (appendices C and D as written): an inner actor f_lambda(l) that
+# outputs theta, an outer actor f_psi for l, one persistent copy of the latent model,
+# abstraction, posterior and KL critic per policy parameter (490 of them) trained on its own
+# candidates (l~, theta~_i), inner critics Q_kappa_i(l~, theta~_i) and an outer critic Q_nu(l~).
+# See docs/algorithm.md, "The paper estimator". The budget is the per-parameter preset's; no
+# result of this preset has been measured yet.
+description: Four rooms, the paper's nested bandits with 490 persistent copies (estimator paper), 28 minutes on 2 CPU cores.
+env: four-rooms
+estimator: paper
+budget:
+  updates: 800
+  seconds: 1680
+interaction:
+  skills_per_phase: 256
+  replay_capacity: 4096
+  recent_fraction: 0.5
+policy:
+  hidden: [32]
+  lr: 3.0e-3
+  lr_final_fraction: 0.3
+skill_side:
+  lr: 3.0e-3
+reward:
+  inner_steps: 40
+  kl_critics: 1
+paper:
+  noise: 0.05
+  candidates: 1
+  inner_steps: 10
+  batch: 32
+  copy_lr: 2.0e-3
+  critic_lr: 0.5
+  outer_critic_lr: 0.5
+  outer_candidates: 8
+  outer_steps: 5
+  l_conditioned: true
+logging:
+  log_every: 10
+  quick_eval_every: 50
+  checkpoint_every: 25

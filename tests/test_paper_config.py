@@ -1,0 +1,150 @@
+"""``estimator: paper``: what the config accepts and refuses, its presets, state and resume.
+
+Bad input is one ``error:`` line on stderr, exit code 2, and nothing written: the estimator with a
+baseline, with a setting only another estimator reads, or on the torch backend. The learner's
+state adds the nested bandits and the persistent copies under pinned names, and a run restored
+from its checkpoint arrays continues exactly as the uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import presets
+from opeb_cli.app import app
+from opeb_cli.checkpoint import Checkpoint, load_checkpoint, save_checkpoint, size_bound
+from opeb_cli.config import Config
+from opeb_cli.resolve import resolve_config
+
+PAPER = ["train", "--preset", "four-rooms-paper", "--backend", "jax"]
+PAPER_PRESETS = [name for name in presets.names() if name.endswith("-paper")]
+
+
+def assert_one_line_error(result, *expected: str) -> None:
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    for text in expected:
+        assert text in lines[0], lines[0]
+    assert "Traceback" not in result.output
+
+
+def test_every_task_has_a_paper_preset() -> None:
+    assert sorted(PAPER_PRESETS) == [
+        "four-rooms-paper",
+        "four-rooms-pick-place-paper",
+        "qr-nav-paper",
+        "qr-pick-place-paper",
+    ]
+    for name in PAPER_PRESETS:
+        config = resolve_config(None, name, None, [], None, "jax")
+        assert config.estimator == "paper" and config.env == name.removesuffix("-paper")
+    # the default preset of an environment stays its pathwise one
+    assert resolve_config("four-rooms", None, None, [], None, None).estimator == "pathwise"
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["--algo", "eb"], ["estimator paper is OPEB's", "eb"]),
+        (["--set", "per_parameter.batch=8"], ["'per_parameter.batch'", "per-parameter estimator"]),
+        (["--set", "policy.steps_per_update=2"], ["'policy.steps_per_update'", "pathwise"]),
+        (["--set", "policy.batch=64"], ["'policy.batch'", "pathwise estimator"]),
+        (["--backend", "torch"], ["estimator paper runs on the JAX backend only"]),
+    ],
+)
+def test_paper_with_what_it_does_not_read_is_one_line_and_writes_nothing(
+    runner, workdir, fake_backend, args: list[str], expected: list[str]
+) -> None:
+    result = runner.invoke(app, [*PAPER, *args])
+    assert_one_line_error(result, *expected)
+    assert list(workdir.iterdir()) == []
+    assert fake_backend.seen == []
+
+
+def test_the_smoke_preset_with_estimator_paper_names_its_per_parameter_keys(
+    runner, workdir, fake_backend
+) -> None:
+    sets = ["--set", "estimator=paper"]
+    result = runner.invoke(app, ["train", "--preset", "smoke", "--backend", "jax", *sets])
+    assert_one_line_error(result, "'per_parameter.batch'", "(and 1 more)", "*-paper preset")
+    assert list(workdir.iterdir()) == []
+
+
+def test_a_paper_config_written_in_full_reads_back() -> None:
+    # a checkpoint's config holds every key, per_parameter.* included: it must still validate
+    config = resolve_config(None, "four-rooms-paper", None, [], None, "jax")
+    assert Config.model_validate(config.model_dump(mode="json")) == config
+
+
+# --- the learner's state ------------------------------------------------------------------
+
+jax = pytest.importorskip("jax")
+
+TINY = {
+    "env": "four-rooms",
+    "estimator": "paper",
+    "budget": {"updates": 10},
+    "interaction": {"skills_per_phase": 32, "replay_capacity": 256},
+    "policy": {"hidden": [2]},
+    "reward": {"inner_steps": 2, "batch": 16, "hidden": [8], "kl_critics": 2},
+    "paper": {"inner_steps": 2, "batch": 8, "outer_steps": 2, "outer_candidates": 2},
+}
+
+
+def tiny_learner():
+    from backends.jax.learner import Learner
+
+    return Learner(Config.model_validate(TINY))
+
+
+def test_the_paper_state_adds_the_bandits_and_the_persistent_copies() -> None:
+    from backends.jax.learner import Learner
+
+    learner = tiny_learner()
+    n_theta = learner.n_theta
+    arrays = learner.arrays()
+    pathwise = Learner(Config.model_validate({**TINY, "estimator": "pathwise"})).arrays()
+    extra = set(arrays) - set(pathwise)
+    assert {"state.lambda.base", "state.lambda.slope", "state.kappa", "state.nu"} <= extra
+    assert arrays["state.kappa"].shape == (n_theta, 4) and arrays["state.nu"].shape == (3,)
+    assert "state.policy_opt.adam.mu.base" in extra and "state.policy_opt.adam.mu" in pathwise
+    copies = {name for name in extra if name.startswith("state.copies.")}
+    for net in ("latent_model", "abstraction", "posterior", "kl_critic"):
+        name = f"state.copies.{net}.0.weight"
+        assert name in copies and arrays[name].shape == (
+            n_theta,
+            *arrays[f"reward.{net}.0.weight"].shape,
+        )
+    assert "state.copies_opt.networks.adam.mu.posterior.1.bias" in extra
+    assert "state.copies_opt.kl_critic.adam.nu.0.weight" in extra
+    np.testing.assert_array_equal(arrays["policy.theta"], arrays["state.lambda.base"])
+
+
+@pytest.mark.slow
+def test_a_restored_paper_run_continues_exactly_and_its_checkpoint_is_within_bounds(
+    tmp_path,
+) -> None:
+    first = tiny_learner()
+    for _ in range(3):
+        first.step()
+    meta = {
+        "config": first.config.model_dump(mode="json"),
+        "backend": "jax",
+        "algo": "opeb",
+        "estimator": "paper",
+        "counters": dict(first.counters),
+    }
+    path = tmp_path / "run.ckpt"
+    save_checkpoint(path, Checkpoint(meta=meta, arrays=first.arrays()))
+    assert path.stat().st_size <= size_bound(meta)
+    loaded = load_checkpoint(path)
+    second = tiny_learner()
+    second.restore(loaded.arrays, loaded.counters)
+    for _ in range(2):
+        expected, got = first.step(), second.step()
+        for name in ("reward", "gradient_cosine_vs_copies", "grad_log_side", "skill_side"):
+            assert got[name] == expected[name], name
+    for name, value in first.arrays().items():
+        np.testing.assert_array_equal(second.arrays()[name], value, err_msg=name)
