@@ -502,21 +502,30 @@ class Config(_Section):
 PATHWISE_ONLY = ("steps_per_update", "batch")  # policy.* keys only the pathwise estimator reads
 
 
-def others_settings(layer: dict[str, Any]) -> list[tuple[str, str]]:
-    """The keys a user's merged config layer sets that only another estimator than ``paper``
-    reads, with that estimator: every ``per_parameter.*`` (per-parameter), and
+def others_settings(layer: dict[str, Any], config: Config) -> list[tuple[str, str]]:
+    """The keys a user's merged config layer sets away from their defaults that only another
+    estimator than ``paper`` reads, with that estimator: ``per_parameter.*`` (per-parameter),
     ``policy.steps_per_update`` and ``policy.batch`` (pathwise).
 
-    Read from the user's input, not from a :class:`Config`: a config written into a checkpoint
-    holds every key, so only the layers the user gave say what was asked for.
+    Read from the user's input (``layer``) and the validated ``config``: a config written in full
+    (``opeb presets show``, a checkpoint's) holds every key at its default, which asks nothing.
     """
     found: list[tuple[str, str]] = []
-    per_parameter = layer.get("per_parameter")
-    if isinstance(per_parameter, dict):
-        found += [(f"per_parameter.{name}", "per-parameter") for name in sorted(per_parameter)]
-    policy = layer.get("policy")
-    if isinstance(policy, dict):
-        found += [(f"policy.{name}", "pathwise") for name in PATHWISE_ONLY if name in policy]
+    sections = (
+        ("per_parameter", config.per_parameter, "per-parameter", None),
+        ("policy", config.policy, "pathwise", PATHWISE_ONLY),
+    )
+    for section, values, owner, names in sections:
+        given = layer.get(section)
+        if not isinstance(given, dict):
+            continue
+        for name in sorted(given):
+            if names is not None and name not in names:
+                continue
+            if name in type(values).model_fields:
+                default = type(values).model_fields[name].default
+                if getattr(values, name) != default:
+                    found.append((f"{section}.{name}", owner))
     return found
 
 

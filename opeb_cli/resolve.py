@@ -148,7 +148,7 @@ def check_paper_settings(config: Config, merged: dict[str, Any]) -> None:
     """Refuse (one line) ``estimator: paper`` given with a setting only another estimator reads."""
     if config.estimator != "paper":
         return
-    foreign = others_settings(merged)
+    foreign = others_settings(merged, config)
     if foreign:
         key, owner = foreign[0]
         more = f" (and {len(foreign) - 1} more)" if len(foreign) > 1 else ""

@@ -72,10 +72,14 @@ def test_the_smoke_preset_with_estimator_paper_names_its_per_parameter_keys(
     assert list(workdir.iterdir()) == []
 
 
-def test_a_paper_config_written_in_full_reads_back() -> None:
-    # a checkpoint's config holds every key, per_parameter.* included: it must still validate
+def test_a_paper_config_written_in_full_reads_back(runner, tmp_path) -> None:
+    # `presets show` and a checkpoint write every key, per_parameter.* included (at defaults)
     config = resolve_config(None, "four-rooms-paper", None, [], None, "jax")
     assert Config.model_validate(config.model_dump(mode="json")) == config
+    shown = runner.invoke(app, ["presets", "show", "four-rooms-paper"])
+    assert shown.exit_code == 0, shown.output
+    (tmp_path / "run.yaml").write_text(shown.stdout)
+    assert resolve_config(None, None, tmp_path / "run.yaml", [], None, "jax") == config
 
 
 # --- the learner's state ------------------------------------------------------------------
