@@ -91,7 +91,7 @@ def test_deep_merge_keeps_sibling_keys() -> None:
         ({"sets": ["nope=1"]}, "unknown config key 'nope'; valid keys: algo, backend"),
         ({"sets": ["reward.batch=many"]}, "'reward.batch': Input should be a valid integer"),
         ({"sets": ["reward.batch=0"]}, "config key 'reward.batch': Input should be greater than"),
-        ({"sets": ["estimator=magic"]}, "Input should be 'pathwise' or 'per-parameter'"),
+        ({"sets": ["estimator=magic"]}, "Input should be 'pathwise', 'per-parameter' or 'paper'"),
         ({"sets": ["reward.batch"]}, "expected key.path=value"),
         ({"sets": ["reward.batch=[1"]}, "not valid YAML"),
         ({"backend": "tf"}, "config key 'backend': Input should be 'jax' or 'torch'"),
