@@ -152,3 +152,63 @@ def test_a_restored_paper_run_continues_exactly_and_its_checkpoint_is_within_bou
             assert got[name] == expected[name], name
     for name, value in first.arrays().items():
         np.testing.assert_array_equal(second.arrays()[name], value, err_msg=name)
+
+
+@pytest.mark.slow
+def test_two_updates_on_four_devices_equal_the_single_device_updates(tmp_path) -> None:
+    """The copies axis (70 copies, padded to 72) split over four simulated CPU devices gives the
+    single-device state, as ``tests/test_devices.py`` checks for ``per-parameter``.
+
+    The copies' networks are held (``copy_lr: 0``) and the inner actor takes SGD steps: Adam's
+    first steps move a value by about the step whatever its gradient's size, so the
+    summation-order differences of the split turn into visible ones on near-zero gradients
+    (measured: with the copies' Adam, 3 of 70 entries of ``policy_opt``'s moments off by up to
+    1.1e-4; with the inner actor's Adam, 4 of 70 entries of ``lambda.slope``, whose gradient
+    is near zero while ``l`` stays at its start). The critics, both actors and the copies'
+    data still go through the sharded update.
+    """
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from test_devices import FOUR_DEVICES, REPO
+
+    tiny = {
+        "estimator": "paper",
+        "interaction": {"skills_per_phase": 16, "replay_capacity": 64},
+        "policy": {"hidden": [4], "optimizer": "sgd"},
+        "skill_side": {"learn": True},
+        "reward": {"inner_steps": 2, "batch": 16, "hidden": [16]},
+        "paper": {
+            "inner_steps": 2,
+            "batch": 4,
+            "outer_steps": 2,
+            "outer_candidates": 2,
+            "copy_lr": 0.0,
+        },
+    }
+    env = {**os.environ, "JAX_NUM_CPU_DEVICES": "4", "PYTHONPATH": str(REPO)}
+    out = str(tmp_path / "state")
+    done = subprocess.run(
+        [sys.executable, "-c", FOUR_DEVICES, out, json.dumps(tiny)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    mesh, one = np.load(out + "-mesh.npz"), np.load(out + "-one.npz")
+    assert (str(mesh["devices"]), str(one["devices"])) == ("4 x cpu", "1 x cpu")
+    assert set(mesh.files) == set(one.files)
+    assert mesh["state.kappa"].shape == (70, 4) and np.any(mesh["state.kappa"] != 0)
+    for name in one.files:
+        if name == "devices":
+            continue
+        # a metric such as the slopes' signal-to-noise (a mean over the std of two steps)
+        # magnifies summation-order differences: measured 3.5e-4 relative
+        rtol = 2e-3 if name.startswith("metric.") else 2e-4
+        if one[name].dtype.kind == "f":
+            np.testing.assert_allclose(mesh[name], one[name], rtol=rtol, atol=2e-5, err_msg=name)
+        else:
+            np.testing.assert_array_equal(mesh[name], one[name], err_msg=name)
