@@ -136,7 +136,7 @@ def free_nats(steps_taken: Array, free: float, steps: int) -> Array | float:
     networks: ``free`` nats (``reward.kl_free_nats``), falling linearly to 0 over ``steps``
     (``reward.kl_free_steps``; 0 keeps it constant).
 
-    Measured on four-rooms (``docs/algorithm.md``, "Why some seeds fail"): without it, the latent
+    Measured on four-rooms (``docs/algorithm.md``, "Why some seeds stall"): without it, the latent
     model of some seeds stays uninformative (replay KL and ``log q`` both near 1 nat) while the
     skills already spread over the room.
     """

@@ -209,6 +209,19 @@ def reward_function_loss(
     return -objective, {"log_q": log_q, "kl_replay": kl, "a": a}
 
 
+def candidate_loss_and_reward(
+    problem: Problem, nets, theta, log_side, u, latent_noise, a_r, s_r, obs_stats, kl_noise, cand
+):
+    """A candidate skillset's Eq.-7 loss (for its copy's reward functions) and its reward
+    ``R(s0, l~, theta~)`` under those functions (the pessimistic KL critics' penalty included)."""
+    neg_j, terms = reward_function_loss(
+        problem, nets, theta, log_side, u, latent_noise, a_r, s_r, obs_stats, kl_noise, cand
+    )
+    _, penalty = kl_penalty(problem, kl_critic_values(problem, nets["kl_critic"], terms["a"], cand))
+    h_z = core.skill_entropy(problem.skill_dim, jnp.exp(log_side))
+    return neg_j, core.reward(h_z, terms["log_q"], penalty)
+
+
 def kl_critic_loss(problem: Problem, kl_layers, nets, a_rk, s_rk, obs_stats, kl_noise, cand):
     """Regression of each ensemble member on the replay KL of its own batch (targets fixed)."""
     targets = jax.lax.stop_gradient(

@@ -107,13 +107,9 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
 
         def candidate_terms(params, th_c, ls_c):
             full = {**params, "kl_critic": kl_layers}
-            neg_j, terms = objective.reward_function_loss(
+            return objective.candidate_loss_and_reward(
                 problem, full, th_c, ls_c, u, latent_noise, a_r, s_r, obs_stats, kl_noise, cand
             )
-            values = objective.kl_critic_values(problem, kl_layers, terms["a"], cand)
-            _, penalty = objective.kl_penalty(problem, values)
-            h_z = core.skill_entropy(skill_dim, jnp.exp(ls_c))
-            return neg_j, core.reward(h_z, terms["log_q"], penalty)
 
         def loss(params):
             losses, rewards = jax.vmap(lambda t, s: candidate_terms(params, t, s))(th, ls)

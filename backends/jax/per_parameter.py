@@ -33,7 +33,6 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from backends import core
 from backends.core import count_parameters
 from backends.jax import objective, sharding, steps
 from backends.jax.networks import CANDIDATE_FEATURES, ENCODER
@@ -112,13 +111,9 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
             th, ls = candidate(theta, log_side, index, e)
             cand = jnp.reshape(e, (CANDIDATE_FEATURES,))
             full = {**params, "kl_critic": kl_layers}
-            neg_j, terms = objective.reward_function_loss(
+            return objective.candidate_loss_and_reward(
                 problem, full, th, ls, u, latent_noise, a_r, s_r, obs_stats, kl_noise, cand
             )
-            values = objective.kl_critic_values(problem, kl_layers, terms["a"], cand)
-            _, penalty = objective.kl_penalty(problem, values)
-            h_z = core.skill_entropy(skill_dim, jnp.exp(ls))
-            return neg_j, core.reward(h_z, terms["log_q"], penalty)
 
         def loss(params):
             losses, rewards = jax.vmap(lambda e: candidate_terms(params, e))(eps_all)
