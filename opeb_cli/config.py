@@ -133,6 +133,15 @@ class PolicyConfig(_Section):
         gt=0,
         description="Scale of the policy's initial output layer (small: skills start close).",
     )
+    centre_outputs: bool = Field(
+        False,
+        description=(
+            "Shift the initial output layer's bias so that every action's pre-squash output "
+            "averages 0 over the initial skill cube: each action, a grip's sign included, then "
+            "takes both signs across the first phases' skills (docs/algorithm.md, 'Grips the "
+            "gradient cannot see')."
+        ),
+    )
     lr: float = Field(
         1e-3, gt=0, description="Step size of the inner actor f_lambda, which outputs theta."
     )

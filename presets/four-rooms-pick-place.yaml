@@ -6,14 +6,16 @@
 # policy's output layer starts ten times larger than the default (init_scale 1.0), so that the
 # first phases' grips differ between skills and the reward functions can see what a grip does,
 # and the skill cube starts three times wider (skill_side.initial 3), so that mixed grips survive
-# the first updates' contraction of the skillset: every training seed 0-5 then carries the object,
-# 8.88 +- 0.41 nats against 7.13 +- 1.41 at side 1 (README, docs/algorithm.md).
-description: Four rooms pick-and-place, pathwise gradient of the reward, under 20 minutes on 2 CPU cores.
+# the first updates' contraction of the skillset. The policy's initial outputs are centred over
+# the first skill cube (policy.centre_outputs), so every step's grip is closed in about half of
+# the first skills whatever the seed: without it seeds 9 and 11 start one-sided (a step where 98%
+# or 7% of the skills grip) and never carry the object (docs/algorithm.md, "Grips the gradient
+# cannot see").
+description: Four rooms pick-and-place, pathwise gradient of the reward, 2,000 updates.
 env: four-rooms-pick-place
 estimator: pathwise
 budget:
   updates: 2000
-  seconds: 1140
 interaction:
   skills_per_phase: 256
   replay_capacity: 4096
@@ -23,6 +25,7 @@ skill_side:
 policy:
   hidden: [32]
   init_scale: 1.0
+  centre_outputs: true
   lr: 1.0e-3
   lr_final_fraction: 0.1
   steps_per_update: 5

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from backends import policy_init
 from backends.core import count_parameters
 from backends.jax import networks, objective, pathwise, replay, sharding
 from backends.jax import state as state_io
@@ -194,6 +195,16 @@ class Learner:
             k_policy, list(self.problem.policy_sizes), config.policy.init_scale
         )
         theta = jnp.concatenate([jnp.concatenate([w.ravel(), b]) for w, b in layers])
+        if config.policy.centre_outputs:
+            theta = jnp.asarray(
+                policy_init.centred_policy(
+                    np.asarray(theta),
+                    self.problem.policy_sizes,
+                    np.asarray(self.problem.s0, np.float32),
+                    config.skill_side.initial,
+                    config.policy.activation,
+                )
+            )
         nets = networks.init_reward_networks(
             k_nets,
             env.action_dim,

@@ -15,11 +15,17 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from backends import policy_init
 from backends.torch import networks
 from backends.torch.networks import Layers, from_numpy, to_numpy
 from backends.torch.replay import Replay
 from environments import Environment
-from opeb_cli.config import Config, abstraction_encoder_sizes, policy_sizes_of
+from opeb_cli.config import (
+    Config,
+    abstraction_encoder_sizes,
+    policy_sizes_of,
+    policy_start_input,
+)
 
 
 @dataclass
@@ -81,6 +87,17 @@ def initial_state(config: Config, env: Environment, generator: torch.Generator) 
     networks, an empty replay buffer."""
     layers = networks.init_mlp(generator, policy_sizes_of(config, env), config.policy.init_scale)
     theta = torch.cat([torch.cat([w.reshape(-1), b]) for w, b in layers])
+    if config.policy.centre_outputs:
+        theta = from_numpy(
+            policy_init.centred_policy(
+                to_numpy(theta),
+                policy_sizes_of(config, env),
+                np.asarray(policy_start_input(env), np.float32),
+                config.skill_side.initial,
+                config.policy.activation,
+            ),
+            theta.device,
+        )
     nets = networks.init_reward_networks(
         generator,
         env.action_dim,
