@@ -206,9 +206,22 @@ def load_result(run_dir: Path, samples: int, console: Console) -> RunResult:
     )
 
 
+# Keys that never change what a run computes: its seed (what the groups are over) and its
+# preset's prose description.
+NOT_COMPARED = ("seed", "description")
+
+
+def comparable(config: dict[str, Any]) -> dict[str, Any]:
+    """A resolved config without what cannot change the computation: the seed, the description,
+    and the ``paper`` section unless the run's estimator is ``paper`` (configs resolved before that
+    estimator existed lack the section; the others never read it)."""
+    ignored = NOT_COMPARED if config.get("estimator") == "paper" else (*NOT_COMPARED, "paper")
+    return {key: value for key, value in config.items() if key not in ignored}
+
+
 def config_id(config: dict[str, Any]) -> str:
-    """A short hash of a resolved config with its seed removed: equal for the seeds of one run."""
-    rest = {key: value for key, value in config.items() if key != "seed"}
+    """A short hash of :func:`comparable`: equal for the seeds of one run."""
+    rest = comparable(config)
     return hashlib.sha256(json.dumps(rest, sort_keys=True).encode("utf-8")).hexdigest()[:12]
 
 
@@ -361,10 +374,7 @@ def _config_lines(groups: Groups, envs: list[str]) -> list[str]:
         for algo in ALGO_ORDER:
             variants = groups.get((env, algo), [])
             for index, runs in enumerate(variants[1:], start=1):
-                base, other = (
-                    {k: v for k, v in found[0].config.items() if k != "seed"}
-                    for found in (variants[0], runs)
-                )
+                base, other = (comparable(found[0].config) for found in (variants[0], runs))
                 changes = "; ".join(
                     f"{key} {before!r} -> {after!r}"
                     for key, before, after in changed_keys(base, other)
