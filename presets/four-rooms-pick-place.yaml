@@ -6,11 +6,9 @@
 # policy's output layer starts ten times larger than the default (init_scale 1.0), so that the
 # first phases' grips differ between skills and the reward functions can see what a grip does,
 # and the skill cube starts three times wider (skill_side.initial 3), so that mixed grips survive
-# the first updates' contraction of the skillset. The policy's initial outputs are centred over
-# the first skill cube (policy.centre_outputs), so every step's grip is closed in about half of
-# the first skills whatever the seed: without it seeds 9 and 11 start one-sided (a step where 98%
-# or 7% of the skills grip) and never carry the object (docs/algorithm.md, "Grips the gradient
-# cannot see").
+# the first updates' contraction of the skillset: every training seed 0-5 then carries the object
+# (README, docs/algorithm.md). Seeds outside them can still settle without carrying (docs/algorithm.md,
+# "Seeds that never grip both ways").
 description: Four rooms pick-and-place, pathwise gradient of the reward, 2,000 updates.
 env: four-rooms-pick-place
 estimator: pathwise
@@ -25,7 +23,6 @@ skill_side:
 policy:
   hidden: [32]
   init_scale: 1.0
-  centre_outputs: true
   lr: 1.0e-3
   lr_final_fraction: 0.1
   steps_per_update: 5

@@ -2,10 +2,10 @@
 
 In ``four-rooms-pick-place`` a grip acts by its sign; a randomly initialised policy can leave a
 grip closed or open for nearly every skill at some step (seed 11: 7% of the skills grip at step
-2, 13% at step 3), the replay then never contrasts a carry with its absence, and the skillset
-settles without carrying (``docs/algorithm.md``, "Grips the gradient cannot see"). The preset
-centres the policy's initial outputs over the first skill cube. These tests fail when the
-centring is removed from the code or from the preset.
+2), and seeds 9 and 11 of the preset never carry the object (``docs/algorithm.md``, "Seeds that
+never grip both ways"). Centring the policy's initial outputs over the first skill cube starts
+every step's grip balanced; it is an option, not in the preset, because it did not reliably
+make those seeds carry. These tests fail when the centring is removed from the code.
 """
 
 from __future__ import annotations
@@ -52,10 +52,9 @@ def test_centring_moves_only_the_output_bias_and_zeroes_the_mean_output():
 
 @pytest.mark.parametrize("backend", ["jax", "torch"])
 @pytest.mark.parametrize("seed", BIASED_SEEDS)
-def test_the_pick_place_preset_starts_with_both_grip_signs_at_every_step(backend, seed):
+def test_a_centred_policy_starts_with_both_grip_signs_at_every_step(backend, seed):
     pytest.importorskip(backend)
-    config = resolve_config(None, PICK_PLACE, None, [], seed, backend)
-    assert config.policy.centre_outputs, "the pick-and-place preset no longer centres its policy"
+    config = resolve_config(None, PICK_PLACE, None, ["policy.centre_outputs=true"], seed, backend)
     if backend == "jax":
         from backends.jax.learner import Learner
 
@@ -74,35 +73,12 @@ def test_the_pick_place_preset_starts_with_both_grip_signs_at_every_step(backend
 
 
 def test_without_centring_those_seeds_start_with_a_one_sided_grip():
-    """The premise of the remedy: the uncentred policy of these seeds is one-sided somewhere."""
+    """The premise: the preset's (uncentred) policy of these seeds is one-sided somewhere."""
     pytest.importorskip("jax")
     from backends.jax.learner import Learner
 
     for seed in BIASED_SEEDS:
-        config = resolve_config(
-            None, PICK_PLACE, None, ["policy.centre_outputs=false"], seed, "jax"
-        )
+        config = resolve_config(None, PICK_PLACE, None, [], seed, "jax")
         learner = Learner(config)
         shares = _grip_shares(np.asarray(learner.state["theta"]), config, learner.env)
         assert np.min(shares) < 0.1 or np.max(shares) > 0.9, (seed, shares)
-
-
-@pytest.mark.slow
-def test_a_seed_that_never_carries_without_centring_carries_with_it():
-    """Seed 9 of the pick-and-place preset: without centring, 6% of fixed skills have moved the
-    object after 200 updates (the object ends where it started: a 'narrow arc'); with it, 92%."""
-    pytest.importorskip("jax")
-    import jax
-
-    from backends.jax.learner import Learner, draw_noise
-
-    config = resolve_config(None, PICK_PLACE, None, ["budget.seconds=null"], 9, "jax")
-    learner = Learner(config)
-    for _ in range(200):
-        learner.step()
-    side = float(np.exp(np.asarray(learner.state["log_side"])))
-    u = jax.random.uniform(jax.random.PRNGKey(123), (2000, learner.env.skill_dim)) - 0.5
-    a = learner.problem.actions(learner.state["theta"], side * u)
-    _, truth = learner.env.execute(a, draw_noise(learner.env, jax.random.PRNGKey(7), 2000))
-    moved = np.linalg.norm(np.asarray(truth)[:, 2:] - np.array([0.1, 0.0]), axis=1) > 0.05
-    assert moved.mean() > 0.5, f"only {moved.mean():.2f} of the skills moved the object"
