@@ -120,8 +120,13 @@ def to_device(draws: Any, device: torch.device) -> Any:
 
 
 def make_estimator(problem: objective.Problem, config: Config, state: State) -> Any:
+    """The update of ``config.estimator``: pathwise, per-parameter or paper."""
     if config.estimator == "pathwise":
         return Pathwise(problem, config, state)
+    if config.estimator == "paper":
+        from backends.torch.paper import Paper
+
+        return Paper(problem, config, state)
     from backends.torch.per_parameter import PerParameter
 
     return PerParameter(problem, config, state)
