@@ -1,9 +1,9 @@
 """``estimator: paper``: what the config accepts and refuses, its presets, state and resume.
 
 Bad input is one ``error:`` line on stderr, exit code 2, and nothing written: the estimator with a
-baseline, with a setting only another estimator reads, or on the torch backend. The learner's
-state adds the nested bandits and the persistent copies under pinned names, and a run restored
-from its checkpoint arrays continues exactly as the uninterrupted one.
+baseline, or with a setting only another estimator reads; the torch backend accepts it. The
+learner's state adds the nested bandits and the persistent copies under pinned names, and a run
+restored from its checkpoint arrays continues exactly as the uninterrupted one.
 """
 
 from __future__ import annotations
@@ -51,7 +51,6 @@ def test_every_task_has_a_paper_preset() -> None:
         (["--set", "per_parameter.batch=8"], ["'per_parameter.batch'", "per-parameter estimator"]),
         (["--set", "policy.steps_per_update=2"], ["'policy.steps_per_update'", "pathwise"]),
         (["--set", "policy.batch=64"], ["'policy.batch'", "pathwise estimator"]),
-        (["--backend", "torch"], ["estimator paper runs on the JAX backend only"]),
     ],
 )
 def test_paper_with_what_it_does_not_read_is_one_line_and_writes_nothing(
@@ -61,6 +60,15 @@ def test_paper_with_what_it_does_not_read_is_one_line_and_writes_nothing(
     assert_one_line_error(result, *expected)
     assert list(workdir.iterdir()) == []
     assert fake_backend.seen == []
+
+
+def test_paper_is_accepted_on_the_torch_backend() -> None:
+    """``--backend torch`` with a paper preset passes the backend check (it trains:
+    ``tests/test_paper_torch.py``)."""
+    from opeb_cli.algos import check_backend
+
+    config = resolve_config(None, "four-rooms-paper", None, [], None, "torch")
+    assert config.backend == "torch" and check_backend(config) is config
 
 
 def test_the_smoke_preset_with_estimator_paper_names_its_per_parameter_keys(
