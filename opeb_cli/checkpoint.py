@@ -36,12 +36,13 @@ The rest of the learner state, which ``opeb train --resume`` needs (``state.*``)
 
 - ``state.kappa`` ``[n_theta + 1, 3]`` (per-parameter estimator only): each copy's inner critic
   ``(k0, k1, k2)``, the skill side's last.
-- the paper estimator's own (:mod:`backends.jax.paper`): ``state.lambda.base`` and
-  ``state.lambda.slope`` ``[n_theta]`` (the inner actor; ``policy_opt``'s moments are
-  ``mu.base`` ... for it), ``state.copies.<net>.<i>.weight`` ... (the persistent copies,
-  ``[n_theta, ...]``), ``state.copies_opt.networks...`` and ``state.copies_opt.kl_critic...``
-  (their Adam states), ``state.kappa`` ``[n_theta, 4]`` (the inner critics) and ``state.nu``
-  ``[3]`` (the outer critic).
+- the paper estimator's own (:mod:`backends.jax.paper`, :mod:`backends.torch.paper`):
+  ``state.lambda.base`` and ``state.lambda.slope`` ``[n_theta]`` (the inner actor;
+  ``policy_opt``'s moments are ``mu.base`` ... for it), ``state.copies.<net>.<i>.weight`` ...
+  (the persistent copies, ``[n_theta, ...]``), ``state.copies_opt.networks...`` and
+  ``state.copies_opt.kl_critic...`` (their Adam states; each ``adam.count`` is ``[n_theta]``),
+  ``state.kappa`` ``[n_theta, 4]`` (the inner critics) and ``state.nu`` ``[3]`` (the outer
+  critic).
 
 The JAX backend derives these names from the key paths of its state pytree
 (:mod:`backends.jax.state`); another backend that writes and reads the same names and shapes can

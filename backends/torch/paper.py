@@ -385,9 +385,9 @@ class Paper:
     def actor_gradient(self, theta, log_side):
         """``dJ/dbase`` and ``dJ/dslope`` of ``J(lambda) = sum_i Q_kappa_i``, averaged over
         ``l`` and ``log l +- skill_side.noise``."""
-        offsets = [-1.0, 0.0, 1.0] if self.learn_side else [0.0]
-        sides = log_side + self.sigma_l * torch.tensor(offsets, device=theta.device)
-        if not self.learn_side:
+        if self.learn_side:
+            sides = log_side + self.sigma_l * torch.tensor([-1.0, 0.0, 1.0], device=theta.device)
+        else:
             sides = log_side.reshape(1)
 
         def objective_j(base, slope):
