@@ -15,9 +15,14 @@ owns everything of the posterior fit that is the same whatever framework runs it
   :func:`backends.core.keypoint_encoder_apply`);
 - its initial weights and biases, uniform in ``+-1/sqrt(fan_in)``, and every minibatch's indices
   (drawn with replacement), all from one NumPy generator seeded by the evaluation seed;
-- the loop: AdamW steps (weight decay 0 is Adam) with a cosine-decayed step size, in chunks of
-  ``eval_every`` steps, keeping the parameters with the best mean validation log-likelihood, and
-  stopping once ``patience`` checks in a row (after ``min_steps``) found nothing better.
+- the loop: AdamW steps (weight decay 0 is Adam) with a step size that optionally rises linearly
+  for ``warmup`` steps and is then cosine-decayed, in chunks of ``eval_every`` steps, keeping the
+  parameters with the best mean validation log-likelihood, and stopping once ``patience`` checks
+  in a row (after ``min_steps``) found nothing better;
+- optionally (``ema`` > 0) an exponential moving average of the weights (Polyak averaging), with
+  the per-step decays of :func:`ema_decays`: the average, not the weights, is what the
+  validation checks score, what is kept and what scores the held-out split; the optimiser's
+  steps are the same with or without it.
 
 A backend (``backends.<name>.posterior``) only runs the steps and the log-densities in its
 framework (:class:`PosteriorTrainer`). Both backends therefore follow the same optimisation from
@@ -65,6 +70,10 @@ class FitSettings:
     eval_every: int
     min_steps: int  # no early stop before this many steps
     patience: int  # checks in a row without a better validation score that stop it; 0: never
+    warmup: int = 0  # steps of linear warm-up of the step size before the cosine decay
+    # the decay of an exponential moving average (Polyak) of the weights, validated, kept and
+    # scored in place of the weights themselves; 0: none (the weights are what is kept)
+    ema: float = 0.0
 
     def replace(self, **changes: Any) -> FitSettings:
         """A copy with ``changes``; the name gets a ``*`` when anything changed."""
@@ -139,15 +148,18 @@ def get_fit(fit: str | FitSettings, images: bool = False) -> FitSettings:
 class PosteriorTrainer(Protocol):
     """What a backend offers: optimiser steps on ``-log q(u | x)`` and the log-density."""
 
-    def run(self, indices: np.ndarray, rates: np.ndarray) -> None:
+    def run(self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray) -> None:
         """One step per row of ``indices`` ``[steps, batch]`` (rows of the training set),
-        step ``t`` with step size ``rates[t]``."""
+        step ``t`` with step size ``rates[t]``; with ``settings.ema``, after each step the
+        average moves to ``decays[t] * average + (1 - decays[t]) * weights``."""
 
     def validation_score(self) -> float:
-        """Mean ``log q(u | x)`` over the validation set, with the current parameters."""
+        """Mean ``log q(u | x)`` over the validation set, with the current parameters (the
+        average's with ``settings.ema``)."""
 
     def snapshot(self) -> Any:
-        """A copy of the current parameters, unaffected by later steps."""
+        """A copy of the current parameters (the average's with ``settings.ema``), unaffected
+        by later steps."""
 
     def log_prob(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Per-sample ``log q(u | x)`` in nats (float64) under the parameters ``params``."""
@@ -222,10 +234,11 @@ def fit(
     params = initial_params(rng, features, train[1].shape[1], image_shape, settings)
     trainer = make_trainer(params, train, valid, image_shape, settings)
     rates = learning_rates(settings.max_steps, settings)
+    decays = ema_decays(settings.max_steps, settings)
     best, best_score, best_step, done, stale = trainer.snapshot(), -math.inf, 0, 0, 0
     for chunk in chunks(settings.max_steps, settings.eval_every):
         indices = rng.integers(0, len(train[0]), size=(chunk, settings.batch), dtype=np.int32)
-        trainer.run(indices, rates[done : done + chunk])
+        trainer.run(indices, rates[done : done + chunk], decays[done : done + chunk])
         done += chunk
         score = trainer.validation_score()
         if score > best_score:
@@ -246,12 +259,23 @@ def should_stop(done: int, stale: int, settings: FitSettings) -> bool:
 
 
 def learning_rates(steps: int, settings: FitSettings = DEFAULT) -> np.ndarray:
-    """The step size per step: the learning rate cosine-decayed over ``steps`` to its final
-    fraction."""
-    t = np.arange(steps, dtype=np.float64) / max(steps, 1)
+    """The step size per step: after ``settings.warmup`` steps rising linearly to it, the
+    learning rate cosine-decayed over the rest of ``steps`` to its final fraction."""
+    warmup = min(settings.warmup, steps)
+    rise = np.arange(1, warmup + 1, dtype=np.float64) / max(warmup, 1)
+    t = np.arange(steps - warmup, dtype=np.float64) / max(steps - warmup, 1)
     final = settings.final_fraction
     shape = final + (1.0 - final) * 0.5 * (1.0 + np.cos(np.pi * t))
-    return (settings.learning_rate * shape).astype(np.float32)
+    return (settings.learning_rate * np.concatenate([rise, shape])).astype(np.float32)
+
+
+def ema_decays(steps: int, settings: FitSettings = DEFAULT) -> np.ndarray:
+    """The weight average's decay per step: ``min(ema, (1 + t) / (10 + t))`` at step ``t``, so
+    that the first steps' average forgets the initial weights quickly; zeros without ``ema``."""
+    if settings.ema <= 0.0:
+        return np.zeros(steps, dtype=np.float32)
+    t = np.arange(steps, dtype=np.float64)
+    return np.minimum(settings.ema, (1.0 + t) / (10.0 + t)).astype(np.float32)
 
 
 def chunks(steps: int, every: int) -> list[int]:

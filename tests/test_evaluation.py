@@ -127,7 +127,7 @@ class ScriptedTrainer:
         self.scores = list(scores)
         self.steps = 0
 
-    def run(self, indices: np.ndarray, rates: np.ndarray) -> None:
+    def run(self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray) -> None:
         self.steps += len(indices)
 
     def validation_score(self) -> float:

@@ -115,3 +115,71 @@ def test_the_keypoint_encoders_3x3_layer_is_torchs_conv2d() -> None:
     assert ours.shape == (2, 12)
     np.testing.assert_allclose(ours, expected, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(ours[:, 8:], flat.max(axis=1), rtol=1e-5)  # the peaks
+
+
+def _trainer(backend: str, settings: posterior_fit.FitSettings, data, params):
+    if backend == "jax":
+        from backends.jax.posterior import JaxPosteriorTrainer as Trainer
+    else:
+        from backends.torch.posterior import TorchPosteriorTrainer as Trainer
+    return Trainer(params, data, data, None, settings)
+
+
+def _numpy(params) -> list[np.ndarray]:
+    return [np.asarray(t.detach() if hasattr(t, "detach") else t, dtype=np.float64)
+            for layers in params.values() for pair in layers for t in pair]
+
+
+@pytest.mark.parametrize("backend", ["jax", "torch"])
+def test_the_weight_average_is_what_is_validated_kept_and_scored(backend: str) -> None:
+    rng = np.random.default_rng(3)
+    z = rng.uniform(-0.5, 0.5, (300, 2)).astype(np.float32)
+    data = ((0.3 * z + 0.01 * rng.normal(size=(300, 2))).astype(np.float32), z)
+    steps = 12
+    averaged = posterior_fit.DEFAULT.replace(ema=0.5, max_steps=steps, learning_rate=0.02)
+    params = posterior_fit.initial_params(rng, 2, 2, None, averaged)
+    indices = rng.integers(0, 300, (steps, 64), dtype=np.int32)
+    rates = posterior_fit.learning_rates(steps, averaged)
+    decays = posterior_fit.ema_decays(steps, averaged)
+    assert 0.0 < decays[0] < decays[-1] == pytest.approx(0.5)  # min(ema, (1 + t) / (10 + t))
+    # the plain weights, one step at a time, and their average by hand
+    plain = _trainer(backend, averaged.replace(ema=0.0), data, params)
+    expected = _numpy(params)
+    for t in range(steps):
+        plain.run(indices[t : t + 1], rates[t : t + 1], np.zeros(1, np.float32))
+        weights = _numpy(plain.snapshot())
+        expected = [decays[t] * a + (1 - decays[t]) * w for a, w in zip(expected, weights)]
+    trainer = _trainer(backend, averaged, data, params)
+    trainer.run(indices, rates, decays)
+    kept = trainer.snapshot()
+    for ours, theirs in zip(_numpy(kept), expected):
+        np.testing.assert_allclose(ours, theirs, rtol=1e-4, atol=1e-6)
+    assert max(np.abs(a - w).max() for a, w in zip(_numpy(kept), weights)) > 1e-3
+    mean_log_q = float(np.mean(trainer.log_prob(kept, *data)))
+    assert trainer.validation_score() == pytest.approx(mean_log_q, rel=1e-5)
+
+
+def test_both_backends_average_the_same_weights() -> None:
+    rng = np.random.default_rng(5)
+    z = rng.uniform(-0.5, 0.5, (400, 2)).astype(np.float32)
+    s_n = (0.3 * z + 0.01 * rng.normal(size=(400, 2))).astype(np.float32)
+    fit = posterior_fit.DEFAULT.replace(ema=0.9, warmup=10)
+    jax_result, torch_result = (
+        evaluation.score_samples(
+            z, s_n, 1.0, 2, seed=4, steps=30, eval_every=10, backend=backend, fit=fit
+        )
+        for backend in ("jax", "torch")
+    )
+    assert torch_result.best_step == jax_result.best_step
+    assert jax_result.fit["ema"] == 0.9 and jax_result.fit["warmup"] == 10
+    np.testing.assert_allclose(torch_result.test_log_q, jax_result.test_log_q, rtol=5e-3, atol=5e-3)
+
+
+def test_the_warm_up_rises_linearly_then_the_cosine_decays() -> None:
+    settings = posterior_fit.DEFAULT.replace(warmup=100, learning_rate=0.01)
+    rates = posterior_fit.learning_rates(1100, settings)
+    np.testing.assert_allclose(rates[:100], 0.01 * np.arange(1, 101) / 100, rtol=1e-6)
+    assert rates[100] == pytest.approx(0.01) and np.all(np.diff(rates[100:]) <= 0)
+    assert rates[600] == pytest.approx(0.005, rel=1e-3)
+    unwarmed = posterior_fit.learning_rates(1000, settings.replace(warmup=0))
+    np.testing.assert_array_equal(rates[100:], unwarmed)

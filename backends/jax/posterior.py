@@ -47,26 +47,29 @@ class JaxPosteriorTrainer:
     ) -> None:
         import jax.numpy as jnp
 
-        self._tools = _fit_tools(image_shape, settings.encoder, settings.weight_decay)
+        self._ema = settings.ema > 0.0
+        self._tools = _fit_tools(image_shape, settings.encoder, settings.weight_decay, self._ema)
         self._params = {
             name: [(jnp.asarray(w), jnp.asarray(b)) for w, b in layers]
             for name, layers in params.items()
         }
+        # the weights' average starts at the initial weights (``None`` without an average)
+        self._average = self._params if self._ema else None
         self._opt_state = self._tools.optimizer.init(self._params)
         self._train = (jnp.asarray(train[0]), jnp.asarray(train[1]))
         self._valid = (jnp.asarray(valid[0]), jnp.asarray(valid[1]))
 
-    def run(self, indices: np.ndarray, rates: np.ndarray) -> None:
-        self._params, self._opt_state = self._tools.run(
-            self._params, self._opt_state, *self._train, indices, rates
+    def run(self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray) -> None:
+        self._params, self._opt_state, self._average = self._tools.run(
+            self._params, self._opt_state, self._average, *self._train, indices, rates, decays
         )
 
     def validation_score(self) -> float:
-        return float(self._tools.mean_log_prob(self._params, *self._valid))
+        return float(self._tools.mean_log_prob(self.snapshot(), *self._valid))
 
     def snapshot(self) -> Any:
         # JAX arrays are immutable: later steps build new ones and leave these as they are.
-        return self._params
+        return self._average if self._ema else self._params
 
     def log_prob(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         import jax.numpy as jnp
@@ -97,7 +100,11 @@ class _FitTools:
     """The optimiser and the jitted functions of one image shape and encoder, built once."""
 
     def __init__(
-        self, image_shape: tuple[int, int, int] | None, encoder: str, weight_decay: float
+        self,
+        image_shape: tuple[int, int, int] | None,
+        encoder: str,
+        weight_decay: float,
+        ema: bool,
     ) -> None:
         import jax
         import jax.numpy as jnp
@@ -110,20 +117,27 @@ class _FitTools:
             return -jnp.mean(_log_prob(params, x, u, image_shape, encoder))
 
         def step(carry: Any, draw: Any, x: Any, u: Any) -> tuple[Any, None]:
-            params, opt_state = carry
-            index, rate = draw
+            params, opt_state, average = carry
+            index, rate, decay = draw
             grads = jax.grad(loss)(params, x[index], u[index])
             direction, opt_state = self.optimizer.update(grads, opt_state, params)
             # decoupled weight decay (AdamW), on biases too, as torch.optim.AdamW does
             params = jax.tree_util.tree_map(
                 lambda p, d: p - rate * (d + weight_decay * p), params, direction
             )
-            return (params, opt_state), None
+            if ema:  # average + (1 - decay) (weights - average): torch's lerp_
+                average = jax.tree_util.tree_map(
+                    lambda a, p: a + (1.0 - decay) * (p - a), average, params
+                )
+            return (params, opt_state, average), None
 
         @jax.jit
-        def run(params: Any, opt_state: Any, x: Any, u: Any, indices: Any, rates: Any) -> Any:
+        def run(
+            params: Any, opt_state: Any, average: Any, x: Any, u: Any, indices: Any,
+            rates: Any, decays: Any,
+        ) -> Any:
             body = functools.partial(step, x=x, u=u)
-            carry, _ = jax.lax.scan(body, (params, opt_state), (indices, rates))
+            carry, _ = jax.lax.scan(body, (params, opt_state, average), (indices, rates, decays))
             return carry
 
         self.run = run
@@ -135,6 +149,6 @@ class _FitTools:
 
 @functools.cache
 def _fit_tools(
-    image_shape: tuple[int, int, int] | None, encoder: str, weight_decay: float
+    image_shape: tuple[int, int, int] | None, encoder: str, weight_decay: float, ema: bool
 ) -> _FitTools:
-    return _FitTools(image_shape, encoder, weight_decay)
+    return _FitTools(image_shape, encoder, weight_decay, ema)

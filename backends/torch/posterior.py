@@ -57,6 +57,13 @@ class TorchPosteriorTrainer:
             for name, layers in params.items()
         }
         leaves = [tensor for layers in self._params.values() for pair in layers for tensor in pair]
+        self._leaves = leaves
+        # the weights' average (settings.ema), from the initial weights; None without one
+        self._average = self.snapshot_weights() if settings.ema > 0.0 else None
+        self._average_leaves = (
+            [t for layers in self._average.values() for pair in layers for t in pair]
+            if self._average is not None else []
+        )
         # AdamW decays by the step's own rate, as the JAX fit does: p - rate (direction + wd p)
         self._optimizer = torch.optim.AdamW(
             leaves, lr=settings.learning_rate, weight_decay=settings.weight_decay, fused=True
@@ -64,11 +71,12 @@ class TorchPosteriorTrainer:
         self._train = (_tensor(train[0]), _tensor(train[1]))
         self._valid = (_tensor(valid[0]), _tensor(valid[1]))
 
-    def run(self, indices: np.ndarray, rates: np.ndarray) -> None:
+    def run(self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray) -> None:
         x, u = self._train
         group = self._optimizer.param_groups[0]
-        for index, rate in zip(
-            torch.from_numpy(np.ascontiguousarray(indices, dtype=np.int64)), rates.tolist()
+        for index, rate, decay in zip(
+            torch.from_numpy(np.ascontiguousarray(indices, dtype=np.int64)), rates.tolist(),
+            decays.astype(np.float32).tolist(),
         ):
             group["lr"] = rate
             log_q = _log_prob(self._params, x[index], u[index], self._image_shape, self._encoder)
@@ -76,17 +84,32 @@ class TorchPosteriorTrainer:
             self._optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self._optimizer.step()
+            if self._average is not None:  # average + (1 - decay) (weights - average)
+                with torch.no_grad():
+                    torch._foreach_lerp_(self._average_leaves, self._leaves, 1.0 - decay)
 
     def validation_score(self) -> float:
         with torch.no_grad():
-            log_q = _log_prob(self._params, *self._valid, self._image_shape, self._encoder)
+            log_q = _log_prob(self._current(), *self._valid, self._image_shape, self._encoder)
             return float(torch.mean(log_q))
 
     def snapshot(self) -> dict[str, Layers]:
+        if self._average is None:
+            return self.snapshot_weights()
+        return {
+            name: [(w.clone(), b.clone()) for w, b in layers]
+            for name, layers in self._average.items()
+        }
+
+    def snapshot_weights(self) -> dict[str, Layers]:
+        """A copy of the weights themselves (not their average)."""
         return {
             name: [(w.detach().clone(), b.detach().clone()) for w, b in layers]
             for name, layers in self._params.items()
         }
+
+    def _current(self) -> dict[str, Layers]:
+        return self._params if self._average is None else self._average
 
     def log_prob(self, params: dict[str, Layers], x: np.ndarray, u: np.ndarray) -> np.ndarray:
         with torch.no_grad():
