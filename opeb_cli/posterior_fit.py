@@ -7,7 +7,8 @@ owns everything of the posterior fit that is the same whatever framework runs it
   often the validation split is scored and when the fit stops. Two are named in :data:`FITS`
   (flat observations) and :data:`IMAGE_FITS` (images): ``default`` and ``legacy`` (the fixed
   8,000-step fit the project used before, kept so that ``benchmarks/eval_speed.py`` can measure
-  both side by side);
+  both side by side); flat observations also have ``polyak`` (:data:`POLYAK`, the weights'
+  moving average);
 - the network: a ReLU MLP ending in a Gaussian head (mean, log std), after, for image
   observations, an encoder: ``pointwise`` (the legacy 1x1 ReLU convolutions and a spatial
   soft-argmax, :func:`backends.core.pixel_encoder_apply`) or ``keypoints`` (3x3 and 1x1
@@ -126,7 +127,15 @@ DEFAULT = FitSettings(
 DEFAULT_IMAGES = DEFAULT.replace(
     name="default", learning_rate=4e-3, max_steps=5000, min_steps=3800
 )
-FITS = {"default": DEFAULT, "legacy": LEGACY}
+# Flat observations only: the default's network with the weights' moving average (ema) scored in
+# their place, minibatches of 64 and checks every 200 steps. Side by side (docs/evaluation.md) it
+# read 0.005 nats below the legacy fit on a four-rooms checkpoint in a thirteenth of its time, but
+# 0.033 below on a four-rooms-pick-place one (4.6 times faster), so it is selectable, not the
+# default; not measured on images.
+POLYAK = DEFAULT.replace(
+    name="polyak", ema=0.999, batch=64, max_steps=6000, min_steps=4500, eval_every=200
+)
+FITS = {"default": DEFAULT, "legacy": LEGACY, "polyak": POLYAK}
 IMAGE_FITS = {"default": DEFAULT_IMAGES, "legacy": LEGACY}
 
 
@@ -139,10 +148,14 @@ def get_fit(fit: str | FitSettings, images: bool = False) -> FitSettings:
     itself when it already is settings."""
     if isinstance(fit, FitSettings):
         return fit
+    fits = IMAGE_FITS if images else FITS
     try:
-        return (IMAGE_FITS if images else FITS)[fit]
+        return fits[fit]
     except KeyError:
-        raise UnknownFitError(f"unknown fit {fit!r}; choose one of: {', '.join(FITS)}") from None
+        kind = "image observations" if images else "flat observations"
+        raise UnknownFitError(
+            f"unknown fit {fit!r} for {kind}; choose one of: {', '.join(fits)}"
+        ) from None
 
 
 class PosteriorTrainer(Protocol):

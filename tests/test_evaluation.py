@@ -190,6 +190,14 @@ def test_the_legacy_fit_is_the_old_fixed_8000_steps() -> None:
         posterior_fit.get_fit("fastest")
 
 
+def test_the_polyak_fit_scores_a_weight_average_and_is_for_flat_observations() -> None:
+    polyak = posterior_fit.get_fit("polyak")
+    assert polyak.ema > 0 and (polyak.batch, polyak.max_steps) == (64, 6000)
+    assert posterior_fit.get_fit("default").ema == posterior_fit.get_fit("legacy").ema == 0.0
+    with pytest.raises(posterior_fit.UnknownFitError, match="image observations"):
+        posterior_fit.get_fit("polyak", images=True)
+
+
 def test_rollouts_go_in_chunks_and_report_progress(monkeypatch) -> None:
     monkeypatch.setattr(evaluation, "ROLLOUT_CHUNK", 64)
     seen = []
