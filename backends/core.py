@@ -166,6 +166,8 @@ def _activate(xp: Any, h: Array, activation: str) -> Array:
         return xp.maximum(h, 0.0)
     if activation == "elu":
         return xp.where(h > 0, h, xp.exp(xp.minimum(h, 0.0)) - 1.0)
+    if activation == "silu":  # h sigmoid(h)
+        return h / (1.0 + xp.exp(-h))
     raise ValueError(f"unknown activation {activation!r}")
 
 

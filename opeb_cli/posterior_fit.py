@@ -75,6 +75,7 @@ class FitSettings:
     # the decay of an exponential moving average (Polyak) of the weights, validated, kept and
     # scored in place of the weights themselves; 0: none (the weights are what is kept)
     ema: float = 0.0
+    activation: Literal["relu", "silu"] = "relu"  # the MLP's, between its layers
 
     def replace(self, **changes: Any) -> FitSettings:
         """A copy with ``changes``; the name gets a ``*`` when anything changed."""

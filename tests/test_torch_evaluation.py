@@ -38,7 +38,12 @@ KEYPOINTS = posterior_fit.DEFAULT_IMAGES.replace(
 )
 
 
-@pytest.mark.parametrize("fit", ["default", "legacy", KEYPOINTS], ids=["default", "legacy", "kp"])
+SILU = posterior_fit.DEFAULT.replace(activation="silu", ema=0.9)
+
+
+@pytest.mark.parametrize(
+    "fit", ["default", "legacy", KEYPOINTS, SILU], ids=["default", "legacy", "kp", "silu"]
+)
 @pytest.mark.parametrize("image_shape", [None, (13, 13, 3)])
 def test_both_backends_take_the_same_steps(image_shape, fit) -> None:
     rng = np.random.default_rng(5)

@@ -48,7 +48,9 @@ class JaxPosteriorTrainer:
         import jax.numpy as jnp
 
         self._ema = settings.ema > 0.0
-        self._tools = _fit_tools(image_shape, settings.encoder, settings.weight_decay, self._ema)
+        self._tools = _fit_tools(
+            image_shape, settings.encoder, settings.weight_decay, self._ema, settings.activation
+        )
         self._params = {
             name: [(jnp.asarray(w), jnp.asarray(b)) for w, b in layers]
             for name, layers in params.items()
@@ -79,7 +81,12 @@ class JaxPosteriorTrainer:
 
 
 def _log_prob(
-    params: Any, x: Any, u: Any, image_shape: tuple[int, int, int] | None, encoder: str
+    params: Any,
+    x: Any,
+    u: Any,
+    image_shape: tuple[int, int, int] | None,
+    encoder: str,
+    activation: str = "relu",
 ) -> Any:
     """Per-sample ``log q(u | x)`` of the posterior network."""
     import jax
@@ -92,7 +99,7 @@ def _log_prob(
         x = core.pixel_encoder_apply(
             params["encoder"], x, image_shape, detach=jax.lax.stop_gradient
         )
-    mean, log_std = core.gaussian_head(core.mlp_apply(params["head"], x, "relu"))
+    mean, log_std = core.gaussian_head(core.mlp_apply(params["head"], x, activation))
     return core.gaussian_log_prob(u, mean, log_std)
 
 
@@ -105,6 +112,7 @@ class _FitTools:
         encoder: str,
         weight_decay: float,
         ema: bool,
+        activation: str = "relu",
     ) -> None:
         import jax
         import jax.numpy as jnp
@@ -114,7 +122,7 @@ class _FitTools:
         self.optimizer = optax.scale_by_adam()
 
         def loss(params: Any, x: Any, u: Any) -> Any:
-            return -jnp.mean(_log_prob(params, x, u, image_shape, encoder))
+            return -jnp.mean(_log_prob(params, x, u, image_shape, encoder, activation))
 
         def step(carry: Any, draw: Any, x: Any, u: Any) -> tuple[Any, None]:
             params, opt_state, average = carry
@@ -141,14 +149,19 @@ class _FitTools:
             return carry
 
         self.run = run
-        self.log_prob = jax.jit(lambda params, x, u: _log_prob(params, x, u, image_shape, encoder))
-        self.mean_log_prob = jax.jit(
-            lambda params, x, u: jnp.mean(_log_prob(params, x, u, image_shape, encoder))
-        )
+        def log_prob(params: Any, x: Any, u: Any) -> Any:
+            return _log_prob(params, x, u, image_shape, encoder, activation)
+
+        self.log_prob = jax.jit(log_prob)
+        self.mean_log_prob = jax.jit(lambda params, x, u: jnp.mean(log_prob(params, x, u)))
 
 
 @functools.cache
 def _fit_tools(
-    image_shape: tuple[int, int, int] | None, encoder: str, weight_decay: float, ema: bool
+    image_shape: tuple[int, int, int] | None,
+    encoder: str,
+    weight_decay: float,
+    ema: bool,
+    activation: str = "relu",
 ) -> _FitTools:
-    return _FitTools(image_shape, encoder, weight_decay, ema)
+    return _FitTools(image_shape, encoder, weight_decay, ema, activation)

@@ -51,6 +51,7 @@ class TorchPosteriorTrainer:
     ) -> None:
         self._image_shape = image_shape
         self._encoder = settings.encoder
+        self._activation = settings.activation
         self._params = {
             name: [(_tensor(w).requires_grad_(True), _tensor(b).requires_grad_(True))
                    for w, b in layers]
@@ -79,7 +80,8 @@ class TorchPosteriorTrainer:
             decays.astype(np.float32).tolist(),
         ):
             group["lr"] = rate
-            log_q = _log_prob(self._params, x[index], u[index], self._image_shape, self._encoder)
+            log_q = _log_prob(self._params, x[index], u[index], self._image_shape, self._encoder,
+                              self._activation)
             loss = -torch.mean(log_q)
             self._optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -90,7 +92,8 @@ class TorchPosteriorTrainer:
 
     def validation_score(self) -> float:
         with torch.no_grad():
-            log_q = _log_prob(self._current(), *self._valid, self._image_shape, self._encoder)
+            log_q = _log_prob(self._current(), *self._valid, self._image_shape, self._encoder,
+                              self._activation)
             return float(torch.mean(log_q))
 
     def snapshot(self) -> dict[str, Layers]:
@@ -113,7 +116,8 @@ class TorchPosteriorTrainer:
 
     def log_prob(self, params: dict[str, Layers], x: np.ndarray, u: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            log_q = _log_prob(params, _tensor(x), _tensor(u), self._image_shape, self._encoder)
+            log_q = _log_prob(params, _tensor(x), _tensor(u), self._image_shape, self._encoder,
+                              self._activation)
         return log_q.numpy().astype(np.float64)
 
 
@@ -123,6 +127,7 @@ def _log_prob(
     u: torch.Tensor,
     image_shape: tuple[int, int, int] | None,
     encoder: str,
+    activation: str = "relu",
 ) -> torch.Tensor:
     """Per-sample ``log q(u | x)`` of the posterior network."""
     if image_shape is not None and encoder == "keypoints":
@@ -131,15 +136,16 @@ def _log_prob(
         )
     elif image_shape is not None:
         x = core.pixel_encoder_apply(params["encoder"], x, image_shape, detach=torch.Tensor.detach)
-    mean, log_std = core.gaussian_head(_mlp(params["head"], x))
+    mean, log_std = core.gaussian_head(_mlp(params["head"], x, activation))
     return core.gaussian_log_prob(u, mean, log_std)
 
 
-def _mlp(layers: Layers, x: torch.Tensor) -> torch.Tensor:
-    """The ReLU MLP of :func:`backends.core.mlp_apply`, with torch's fused ``addmm``."""
+def _mlp(layers: Layers, x: torch.Tensor, activation: str = "relu") -> torch.Tensor:
+    """The MLP of :func:`backends.core.mlp_apply` (ReLU or SiLU), with torch's fused ``addmm``."""
+    act = torch.relu if activation == "relu" else torch.nn.functional.silu
     h = x
     for index, (weight, bias) in enumerate(layers):
         h = torch.addmm(bias, h, weight)
         if index < len(layers) - 1:
-            h = torch.relu(h)
+            h = act(h)
     return h
