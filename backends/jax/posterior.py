@@ -2,7 +2,8 @@
 
 The settings, the initial weights, the minibatch indices and the keep-the-best loop are
 framework-neutral and live in :mod:`opeb_cli.posterior_fit`; this module runs a chunk of AdamW
-steps as one jitted ``jax.lax.scan`` over the given indices, and the log-density of
+steps (and, with ``settings.ema``, the weights' moving average after each, which is then what is
+validated and kept) as one jitted ``jax.lax.scan`` over the given indices, and the log-density of
 ``q(u | x)``: the MLP's Gaussian head, after the image encoder for images (the flat ``x`` being
 row-major ``[row, col, channel]``): the pointwise one of :func:`backends.core.pixel_encoder_apply`
 or the convolutions of :func:`backends.core.keypoint_encoder_apply`.
@@ -104,7 +105,8 @@ def _log_prob(
 
 
 class _FitTools:
-    """The optimiser and the jitted functions of one image shape and encoder, built once."""
+    """The optimiser and the jitted functions of one image shape, encoder, weight decay, moving
+    average (or none) and activation, built once."""
 
     def __init__(
         self,

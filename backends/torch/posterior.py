@@ -2,9 +2,10 @@
 
 The settings, the initial weights, the minibatch indices and the keep-the-best loop are
 framework-neutral and live in :mod:`opeb_cli.posterior_fit`; this module runs the AdamW steps
-(``torch.optim.AdamW``, fused) over the given indices and the log-density of ``q(u | x)``: the
-MLP's Gaussian head, after the image encoder for images: the pointwise one of
-:func:`backends.core.pixel_encoder_apply` or the convolutions of
+(``torch.optim.AdamW``, fused) over the given indices, with ``settings.ema`` the weights'
+moving average after each step (``torch._foreach_lerp_``; then what is validated and kept), and
+the log-density of ``q(u | x)``: the MLP's Gaussian head, after the image encoder for images: the
+pointwise one of :func:`backends.core.pixel_encoder_apply` or the convolutions of
 :func:`backends.core.keypoint_encoder_apply`. From the same start on the same minibatches it follows
 the JAX fit up to float32 rounding (``tests/test_torch_evaluation.py``).
 """
