@@ -320,8 +320,8 @@ def evaluate(
         typer.Option(
             help="The posterior fit: legacy (8,000 steps, the protocol of every reported number), "
             "default (about 4x faster; it can read lower, docs/evaluation.md) or, for flat "
-            "observations, polyak (a moving average of the weights; 4.6-13x faster, read "
-            "0.005-0.033 lower)."
+            "observations, polyak (a moving average of the weights; 3.8-13x faster, read "
+            "0.005-0.072 lower)."
         ),
     ] = "legacy",
     trust_env: TrustEnv = False,

@@ -131,8 +131,8 @@ DEFAULT_IMAGES = DEFAULT.replace(
 # Flat observations only: the default's network with the weights' moving average (ema) scored in
 # their place, minibatches of 64 and checks every 200 steps. Side by side (docs/evaluation.md) it
 # read 0.005 nats below the legacy fit on a four-rooms checkpoint in a thirteenth of its time, but
-# 0.033 below on a four-rooms-pick-place one (4.6 times faster), so it is selectable, not the
-# default; not measured on images.
+# 0.033 and 0.072 below on a four-rooms-pick-place one (evaluation seeds 0 and 1; 4.6 and 3.8
+# times faster), so it is selectable, not the default; not measured on images.
 POLYAK = DEFAULT.replace(
     name="polyak", ema=0.999, batch=64, max_steps=6000, min_steps=4500, eval_every=200
 )
