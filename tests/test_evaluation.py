@@ -127,7 +127,7 @@ class ScriptedTrainer:
         self.scores = list(scores)
         self.steps = 0
 
-    def run(self, indices: np.ndarray, rates: np.ndarray) -> None:
+    def run(self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray) -> None:
         self.steps += len(indices)
 
     def validation_score(self) -> float:
@@ -188,6 +188,14 @@ def test_the_legacy_fit_is_the_old_fixed_8000_steps() -> None:
     assert default.batch * default.max_steps < legacy.batch * legacy.max_steps / 4
     with pytest.raises(posterior_fit.UnknownFitError, match="legacy"):
         posterior_fit.get_fit("fastest")
+
+
+def test_the_polyak_fit_scores_a_weight_average_and_is_for_flat_observations() -> None:
+    polyak = posterior_fit.get_fit("polyak")
+    assert polyak.ema > 0 and (polyak.batch, polyak.max_steps) == (64, 6000)
+    assert posterior_fit.get_fit("default").ema == posterior_fit.get_fit("legacy").ema == 0.0
+    with pytest.raises(posterior_fit.UnknownFitError, match="image observations"):
+        posterior_fit.get_fit("polyak", images=True)
 
 
 def test_rollouts_go_in_chunks_and_report_progress(monkeypatch) -> None:

@@ -2,7 +2,8 @@
 
 The settings, the initial weights, the minibatch indices and the keep-the-best loop are
 framework-neutral and live in :mod:`opeb_cli.posterior_fit`; this module runs a chunk of AdamW
-steps as one jitted ``jax.lax.scan`` over the given indices, and the log-density of
+steps (and, with ``settings.ema``, the weights' moving average after each, which is then what is
+validated and kept) as one jitted ``jax.lax.scan`` over the given indices, and the log-density of
 ``q(u | x)``: the MLP's Gaussian head, after the image encoder for images (the flat ``x`` being
 row-major ``[row, col, channel]``): the pointwise one of :func:`backends.core.pixel_encoder_apply`
 or the convolutions of :func:`backends.core.keypoint_encoder_apply`.
@@ -47,26 +48,31 @@ class JaxPosteriorTrainer:
     ) -> None:
         import jax.numpy as jnp
 
-        self._tools = _fit_tools(image_shape, settings.encoder, settings.weight_decay)
+        self._ema = settings.ema > 0.0
+        self._tools = _fit_tools(
+            image_shape, settings.encoder, settings.weight_decay, self._ema, settings.activation
+        )
         self._params = {
             name: [(jnp.asarray(w), jnp.asarray(b)) for w, b in layers]
             for name, layers in params.items()
         }
+        # the weights' average starts at the initial weights (``None`` without an average)
+        self._average = self._params if self._ema else None
         self._opt_state = self._tools.optimizer.init(self._params)
         self._train = (jnp.asarray(train[0]), jnp.asarray(train[1]))
         self._valid = (jnp.asarray(valid[0]), jnp.asarray(valid[1]))
 
-    def run(self, indices: np.ndarray, rates: np.ndarray) -> None:
-        self._params, self._opt_state = self._tools.run(
-            self._params, self._opt_state, *self._train, indices, rates
+    def run(self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray) -> None:
+        self._params, self._opt_state, self._average = self._tools.run(
+            self._params, self._opt_state, self._average, *self._train, indices, rates, decays
         )
 
     def validation_score(self) -> float:
-        return float(self._tools.mean_log_prob(self._params, *self._valid))
+        return float(self._tools.mean_log_prob(self.snapshot(), *self._valid))
 
     def snapshot(self) -> Any:
         # JAX arrays are immutable: later steps build new ones and leave these as they are.
-        return self._params
+        return self._average if self._ema else self._params
 
     def log_prob(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         import jax.numpy as jnp
@@ -76,7 +82,12 @@ class JaxPosteriorTrainer:
 
 
 def _log_prob(
-    params: Any, x: Any, u: Any, image_shape: tuple[int, int, int] | None, encoder: str
+    params: Any,
+    x: Any,
+    u: Any,
+    image_shape: tuple[int, int, int] | None,
+    encoder: str,
+    activation: str = "relu",
 ) -> Any:
     """Per-sample ``log q(u | x)`` of the posterior network."""
     import jax
@@ -89,15 +100,21 @@ def _log_prob(
         x = core.pixel_encoder_apply(
             params["encoder"], x, image_shape, detach=jax.lax.stop_gradient
         )
-    mean, log_std = core.gaussian_head(core.mlp_apply(params["head"], x, "relu"))
+    mean, log_std = core.gaussian_head(core.mlp_apply(params["head"], x, activation))
     return core.gaussian_log_prob(u, mean, log_std)
 
 
 class _FitTools:
-    """The optimiser and the jitted functions of one image shape and encoder, built once."""
+    """The optimiser and the jitted functions of one image shape, encoder, weight decay, moving
+    average (or none) and activation, built once."""
 
     def __init__(
-        self, image_shape: tuple[int, int, int] | None, encoder: str, weight_decay: float
+        self,
+        image_shape: tuple[int, int, int] | None,
+        encoder: str,
+        weight_decay: float,
+        ema: bool,
+        activation: str = "relu",
     ) -> None:
         import jax
         import jax.numpy as jnp
@@ -107,34 +124,46 @@ class _FitTools:
         self.optimizer = optax.scale_by_adam()
 
         def loss(params: Any, x: Any, u: Any) -> Any:
-            return -jnp.mean(_log_prob(params, x, u, image_shape, encoder))
+            return -jnp.mean(_log_prob(params, x, u, image_shape, encoder, activation))
 
         def step(carry: Any, draw: Any, x: Any, u: Any) -> tuple[Any, None]:
-            params, opt_state = carry
-            index, rate = draw
+            params, opt_state, average = carry
+            index, rate, decay = draw
             grads = jax.grad(loss)(params, x[index], u[index])
             direction, opt_state = self.optimizer.update(grads, opt_state, params)
             # decoupled weight decay (AdamW), on biases too, as torch.optim.AdamW does
             params = jax.tree_util.tree_map(
                 lambda p, d: p - rate * (d + weight_decay * p), params, direction
             )
-            return (params, opt_state), None
+            if ema:  # average + (1 - decay) (weights - average): torch's lerp_
+                average = jax.tree_util.tree_map(
+                    lambda a, p: a + (1.0 - decay) * (p - a), average, params
+                )
+            return (params, opt_state, average), None
 
         @jax.jit
-        def run(params: Any, opt_state: Any, x: Any, u: Any, indices: Any, rates: Any) -> Any:
+        def run(
+            params: Any, opt_state: Any, average: Any, x: Any, u: Any, indices: Any,
+            rates: Any, decays: Any,
+        ) -> Any:
             body = functools.partial(step, x=x, u=u)
-            carry, _ = jax.lax.scan(body, (params, opt_state), (indices, rates))
+            carry, _ = jax.lax.scan(body, (params, opt_state, average), (indices, rates, decays))
             return carry
 
         self.run = run
-        self.log_prob = jax.jit(lambda params, x, u: _log_prob(params, x, u, image_shape, encoder))
-        self.mean_log_prob = jax.jit(
-            lambda params, x, u: jnp.mean(_log_prob(params, x, u, image_shape, encoder))
-        )
+        def log_prob(params: Any, x: Any, u: Any) -> Any:
+            return _log_prob(params, x, u, image_shape, encoder, activation)
+
+        self.log_prob = jax.jit(log_prob)
+        self.mean_log_prob = jax.jit(lambda params, x, u: jnp.mean(log_prob(params, x, u)))
 
 
 @functools.cache
 def _fit_tools(
-    image_shape: tuple[int, int, int] | None, encoder: str, weight_decay: float
+    image_shape: tuple[int, int, int] | None,
+    encoder: str,
+    weight_decay: float,
+    ema: bool,
+    activation: str = "relu",
 ) -> _FitTools:
-    return _FitTools(image_shape, encoder, weight_decay)
+    return _FitTools(image_shape, encoder, weight_decay, ema, activation)

@@ -2,9 +2,10 @@
 
 The settings, the initial weights, the minibatch indices and the keep-the-best loop are
 framework-neutral and live in :mod:`opeb_cli.posterior_fit`; this module runs the AdamW steps
-(``torch.optim.AdamW``, fused) over the given indices and the log-density of ``q(u | x)``: the
-MLP's Gaussian head, after the image encoder for images: the pointwise one of
-:func:`backends.core.pixel_encoder_apply` or the convolutions of
+(``torch.optim.AdamW``, fused) over the given indices, with ``settings.ema`` the weights'
+moving average after each step (``torch._foreach_lerp_``; then what is validated and kept), and
+the log-density of ``q(u | x)``: the MLP's Gaussian head, after the image encoder for images: the
+pointwise one of :func:`backends.core.pixel_encoder_apply` or the convolutions of
 :func:`backends.core.keypoint_encoder_apply`. From the same start on the same minibatches it follows
 the JAX fit up to float32 rounding (``tests/test_torch_evaluation.py``).
 """
@@ -51,12 +52,20 @@ class TorchPosteriorTrainer:
     ) -> None:
         self._image_shape = image_shape
         self._encoder = settings.encoder
+        self._activation = settings.activation
         self._params = {
             name: [(_tensor(w).requires_grad_(True), _tensor(b).requires_grad_(True))
                    for w, b in layers]
             for name, layers in params.items()
         }
         leaves = [tensor for layers in self._params.values() for pair in layers for tensor in pair]
+        self._leaves = leaves
+        # the weights' average (settings.ema), from the initial weights; None without one
+        self._average = self.snapshot_weights() if settings.ema > 0.0 else None
+        self._average_leaves = (
+            [t for layers in self._average.values() for pair in layers for t in pair]
+            if self._average is not None else []
+        )
         # AdamW decays by the step's own rate, as the JAX fit does: p - rate (direction + wd p)
         self._optimizer = torch.optim.AdamW(
             leaves, lr=settings.learning_rate, weight_decay=settings.weight_decay, fused=True
@@ -64,33 +73,52 @@ class TorchPosteriorTrainer:
         self._train = (_tensor(train[0]), _tensor(train[1]))
         self._valid = (_tensor(valid[0]), _tensor(valid[1]))
 
-    def run(self, indices: np.ndarray, rates: np.ndarray) -> None:
+    def run(self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray) -> None:
         x, u = self._train
         group = self._optimizer.param_groups[0]
-        for index, rate in zip(
-            torch.from_numpy(np.ascontiguousarray(indices, dtype=np.int64)), rates.tolist()
+        for index, rate, decay in zip(
+            torch.from_numpy(np.ascontiguousarray(indices, dtype=np.int64)), rates.tolist(),
+            decays.astype(np.float32).tolist(),
         ):
             group["lr"] = rate
-            log_q = _log_prob(self._params, x[index], u[index], self._image_shape, self._encoder)
+            log_q = _log_prob(self._params, x[index], u[index], self._image_shape, self._encoder,
+                              self._activation)
             loss = -torch.mean(log_q)
             self._optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self._optimizer.step()
+            if self._average is not None:  # average + (1 - decay) (weights - average)
+                with torch.no_grad():
+                    torch._foreach_lerp_(self._average_leaves, self._leaves, 1.0 - decay)
 
     def validation_score(self) -> float:
         with torch.no_grad():
-            log_q = _log_prob(self._params, *self._valid, self._image_shape, self._encoder)
+            log_q = _log_prob(self._current(), *self._valid, self._image_shape, self._encoder,
+                              self._activation)
             return float(torch.mean(log_q))
 
     def snapshot(self) -> dict[str, Layers]:
+        if self._average is None:
+            return self.snapshot_weights()
+        return {
+            name: [(w.clone(), b.clone()) for w, b in layers]
+            for name, layers in self._average.items()
+        }
+
+    def snapshot_weights(self) -> dict[str, Layers]:
+        """A copy of the weights themselves (not their average)."""
         return {
             name: [(w.detach().clone(), b.detach().clone()) for w, b in layers]
             for name, layers in self._params.items()
         }
 
+    def _current(self) -> dict[str, Layers]:
+        return self._params if self._average is None else self._average
+
     def log_prob(self, params: dict[str, Layers], x: np.ndarray, u: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            log_q = _log_prob(params, _tensor(x), _tensor(u), self._image_shape, self._encoder)
+            log_q = _log_prob(params, _tensor(x), _tensor(u), self._image_shape, self._encoder,
+                              self._activation)
         return log_q.numpy().astype(np.float64)
 
 
@@ -100,6 +128,7 @@ def _log_prob(
     u: torch.Tensor,
     image_shape: tuple[int, int, int] | None,
     encoder: str,
+    activation: str = "relu",
 ) -> torch.Tensor:
     """Per-sample ``log q(u | x)`` of the posterior network."""
     if image_shape is not None and encoder == "keypoints":
@@ -108,15 +137,16 @@ def _log_prob(
         )
     elif image_shape is not None:
         x = core.pixel_encoder_apply(params["encoder"], x, image_shape, detach=torch.Tensor.detach)
-    mean, log_std = core.gaussian_head(_mlp(params["head"], x))
+    mean, log_std = core.gaussian_head(_mlp(params["head"], x, activation))
     return core.gaussian_log_prob(u, mean, log_std)
 
 
-def _mlp(layers: Layers, x: torch.Tensor) -> torch.Tensor:
-    """The ReLU MLP of :func:`backends.core.mlp_apply`, with torch's fused ``addmm``."""
+def _mlp(layers: Layers, x: torch.Tensor, activation: str = "relu") -> torch.Tensor:
+    """The MLP of :func:`backends.core.mlp_apply` (ReLU or SiLU), with torch's fused ``addmm``."""
+    act = torch.relu if activation == "relu" else torch.nn.functional.silu
     h = x
     for index, (weight, bias) in enumerate(layers):
         h = torch.addmm(bias, h, weight)
         if index < len(layers) - 1:
-            h = torch.relu(h)
+            h = act(h)
     return h
