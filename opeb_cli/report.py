@@ -212,9 +212,17 @@ NOT_COMPARED = ("seed", "description")
 
 
 def comparable(config: dict[str, Any]) -> dict[str, Any]:
-    """A resolved config without what cannot change the computation: the seed, the description,
-    and the ``paper`` section unless the run's estimator is ``paper`` (configs resolved before that
-    estimator existed lack the section; the others never read it)."""
+    """A resolved config as today's code resolves it, without what cannot change the computation.
+
+    Keys added to the config since a run was trained take their defaults (a run from before
+    ``policy.centre_outputs`` existed computed what its default computes); then the seed, the
+    description, and the ``paper`` section unless the run's estimator is ``paper`` (the other
+    estimators never read it) are dropped. A config today's code cannot read stays as it was.
+    """
+    try:
+        config = Config.model_validate(config).model_dump(mode="json")
+    except ValueError:
+        config = dict(config)
     ignored = NOT_COMPARED if config.get("estimator") == "paper" else (*NOT_COMPARED, "paper")
     return {key: value for key, value in config.items() if key not in ignored}
 

@@ -176,11 +176,12 @@ def test_report_groups_by_config_without_the_seed_and_prints_the_statistics(
 
 
 def test_seeds_of_one_recipe_group_together_across_description_and_unread_sections() -> None:
-    """A preset's prose and the ``paper`` section (absent from configs resolved before it
-    existed, never read by the other estimators) do not split one recipe's seeds; anything the
-    run computes from does, and so does ``paper`` for the paper estimator."""
+    """A preset's prose, keys added since a run was trained (at their defaults) and the
+    ``paper`` section (never read by the other estimators) do not split one recipe's seeds;
+    anything the run computes from does, and so does ``paper`` for the paper estimator."""
     base = Config.model_validate({"seed": 0}).model_dump(mode="json")
     older = {key: value for key, value in base.items() if key != "paper"}
+    older["policy"] = {k: v for k, v in base["policy"].items() if k != "centre_outputs"}
     reworded = {**base, "seed": 3, "description": "the same recipe, other words"}
     assert report.config_id(base) == report.config_id(older) == report.config_id(reworded)
     other_budget = {**base, "budget": {**base["budget"], "updates": 7}}
