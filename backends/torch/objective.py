@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from backends import core
+from backends.torch import networks
 from backends.torch.networks import ENCODER, Layers, dense
 
 
@@ -231,3 +232,42 @@ def kl_critic_loss(problem: Problem, kl_layers, nets, a_rk, s_rk, obs_stats, kl_
     member_cand = cand.unsqueeze(-3) if cand.dim() >= 2 else cand
     predictions = kl_critic_values(problem, kl_layers, a_rk, member_cand)
     return torch.mean((predictions - targets) ** 2, dim=(-2, -1)), torch.mean(targets)
+
+
+def candidate_grads_and_rewards(
+    problem: Problem,
+    depths: dict[str, int],
+    params: list[torch.Tensor],
+    kl_layers: Layers,
+    a: torch.Tensor,
+    side_c: torch.Tensor,
+    rows: dict[str, torch.Tensor],
+    obs_stats,
+    cand,
+) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """A set of copies' Eq.-7 gradient over their candidates and each candidate's reward.
+
+    ``a`` ``[*lead, count * batch, action_dim]`` are the candidates' actions on shared skills,
+    ``side_c`` ``[*lead, count]`` their sides, ``rows`` the per-row inputs (``u``,
+    ``latent_noise``, ``a_r``, ``s_r``, ``kl_noise``, ``side``). The gradient is of the sum over
+    copies of the mean over candidates; the rewards ``[*lead, count]`` use the copies' KL critics.
+    The ``per-parameter`` and ``paper`` copy steps share it (as JAX's
+    ``objective.candidate_loss_and_reward``).
+    """
+    lead, count = side_c.shape[:-1], side_c.shape[-1]
+
+    def loss(trainable):
+        nets = networks.unflatten(trainable, depths)
+        log_q, kl = reward_function_terms(
+            problem, nets, a, rows["u"], rows["side"], rows["latent_noise"], rows["a_r"],
+            rows["s_r"], obs_stats, rows["kl_noise"], cand, cand,
+        )
+        losses = -core.reward_function_objective(torch.mean(log_q, -1), torch.mean(kl, -1))
+        return torch.sum(losses), log_q
+
+    grads, (_, log_q) = torch.func.grad_and_value(loss, has_aux=True)(params)
+    log_q_c = torch.mean(log_q.reshape(*lead, count, -1), -1)
+    values = kl_critic_values(problem, kl_layers, a, cand)
+    values = values.reshape(*lead, -1, count, log_q.shape[-1] // count).transpose(-3, -2)
+    _, penalty = kl_penalty(problem, values)
+    return grads, core.reward(core.skill_entropy(problem.skill_dim, side_c), log_q_c, penalty)

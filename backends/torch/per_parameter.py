@@ -35,7 +35,6 @@ from dataclasses import dataclass
 
 import torch
 
-from backends import core
 from backends.core import count_parameters
 from backends.torch import draws as draw_lib
 from backends.torch import networks, objective, optim, runtime, steps
@@ -115,21 +114,11 @@ class CopyStep:
         kl_noise = per_row(draws["kl_noise"])
         kl_layers = networks.unflatten(kl_params, {"kl_critic": self.kl_depth})["kl_critic"]
 
-        def loss(trainable):
-            nets = networks.unflatten(trainable, self.depths)
-            log_q, kl = objective.reward_function_terms(
-                problem, nets, a, u, side_rows, latent_noise, a_r, s_r, obs_stats, kl_noise,
-                cand, cand,
-            )
-            losses = -core.reward_function_objective(torch.mean(log_q, -1), torch.mean(kl, -1))
-            return torch.sum(losses), log_q
-
-        grads, (_, log_q) = torch.func.grad_and_value(loss, has_aux=True)(params)
-        log_q_c = torch.mean(log_q.reshape(*lead, pairs, batch), -1)
-        values = objective.kl_critic_values(problem, kl_layers, a, cand)
-        values = values.reshape(*lead, -1, pairs, batch).transpose(-3, -2)
-        _, penalty = objective.kl_penalty(problem, values)
-        rewards = core.reward(core.skill_entropy(problem.skill_dim, side_c), log_q_c, penalty)
+        per_rows = {"u": u, "side": side_rows, "latent_noise": latent_noise, "a_r": a_r,
+                    "s_r": s_r, "kl_noise": kl_noise}  # fmt: skip
+        grads, rewards = objective.candidate_grads_and_rewards(
+            problem, self.depths, params, kl_layers, a, side_c, per_rows, obs_stats, cand
+        )
         params, opt = optim.step(self.rule, params, grads, opt, self.schedule, self.foreach)
 
         nets = networks.unflatten(params, self.depths)
