@@ -16,10 +16,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from backends import restart
 from backends.protocol import TrainingHooks
 from opeb_cli.checkpoint import CheckpointError
 from opeb_cli.config import Config
 
+RESTART_COUNTERS = ("restarts", "restarted_at")  # backends.restart: kept where a run restarted
 RESUMED_COUNTERS = (
     ("updates", int),
     ("skills_executed", int),
@@ -43,6 +45,12 @@ class LoopLearner(Protocol):
     def arrays(self) -> dict[str, np.ndarray]:
         """The full state in the checkpoint layout."""
 
+    def fresh_arrays(self, seed: int) -> dict[str, np.ndarray]:
+        """A new learner's initial state for ``seed``, in the checkpoint layout (a restart's)."""
+
+    def restore(self, arrays: dict[str, np.ndarray], counters: dict[str, Any]) -> str | None:
+        """Continue from ``arrays`` and ``counters``."""
+
 
 def restore_counters(counters: dict[str, Any], saved: dict[str, Any]) -> None:
     """Copy a checkpoint's ``updates``, ``skills_executed``, ``primitive_steps`` and
@@ -52,6 +60,23 @@ def restore_counters(counters: dict[str, Any], saved: dict[str, Any]) -> None:
         if not isinstance(value, int | float) or isinstance(value, bool):
             raise CheckpointError(f"the checkpoint's counters lack {name!r}")
         counters[name] = kind(value)
+    for name in RESTART_COUNTERS:  # absent in a run that never restarted
+        value = saved.get(name, counters.get(name))
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise CheckpointError(f"the checkpoint's counter {name!r} is not a whole number >= 0")
+        counters[name] = value
+
+
+def restart_learner(learner: LoopLearner, config: Config) -> None:
+    """Draw ``learner``'s policy, skill side and reward functions afresh (``restart.*``),
+    keeping its replay, observation statistics, random state and counters."""
+    counters = learner.counters
+    seed = restart.restart_seed(config.seed, int(counters.get("restarts", 0)) + 1)
+    arrays = restart.restarted_arrays(learner.arrays(), learner.fresh_arrays(seed))
+    restart.count_restart(counters)
+    learner.restore(arrays, dict(counters))
 
 
 def run_loop(
@@ -77,6 +102,10 @@ def run_loop(
         learner.counters["train_seconds"] = seconds_before + time.perf_counter() - started
         done = learner.counters["updates"]
         record: dict[str, Any] = {}
+        reason = restart.restart_reason(config, learner.counters, metrics)
+        if reason is not None:
+            restart_learner(learner, config)
+            record["restart"] = reason
         if done % log.quick_eval_every == 0:
             record.update(hooks.quick_eval(learner.arrays()))
         if done % log.log_every == 0 or record or done == config.budget.updates:

@@ -17,6 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from backends import restart
 from backends.protocol import TrainingHooks
 from opeb_cli.config import Config
 
@@ -38,6 +39,12 @@ class StackedSeeds(Protocol):
     def arrays(self, index: int) -> dict[str, np.ndarray]:
         """Seed ``index``'s full state in the checkpoint layout."""
 
+    def fresh_arrays(self, index: int, seed: int) -> dict[str, np.ndarray]:
+        """Seed ``index``'s config trained with ``seed``: its initial state (a restart's)."""
+
+    def restore(self, index: int, arrays: dict[str, np.ndarray]) -> None:
+        """Replace seed ``index``'s state by ``arrays``."""
+
 
 @dataclass
 class SeedOutcome:
@@ -47,18 +54,31 @@ class SeedOutcome:
     error: Exception | None = None
 
 
+def _restart_member(stack: StackedSeeds, position: int, seed: int) -> None:
+    """Draw seed ``position``'s policy, skill side and reward functions afresh (``restart.*``)."""
+    counters = stack.counters[position]
+    fresh_seed = restart.restart_seed(seed, int(counters.get("restarts", 0)) + 1)
+    fresh = stack.fresh_arrays(position, fresh_seed)
+    stack.restore(position, restart.restarted_arrays(stack.arrays(position), fresh))
+    restart.count_restart(counters)
+
+
 def run_seed_loop(
     stack: StackedSeeds,
     config: Config,
     hooks: Sequence[TrainingHooks],
     resumed: bool,
+    seeds: Sequence[int] | None = None,
 ) -> list[SeedOutcome]:
     """Train every seed of ``stack`` (``hooks[i]`` is seed ``i``'s) until each is done, stopped
     or failed; one outcome per seed, in ``hooks``' order.
 
     ``config`` is the seeds' shared config (their budget and ``logging.*``); ``resumed``: the
-    seeds continue checkpoints at their current update count, all the same.
+    seeds continue checkpoints at their current update count, all the same. ``seeds``: each
+    seed's number (its restarts' seeds derive from it, :mod:`backends.restart`); ``config.seed``
+    for all when not given.
     """
+    seeds = list(seeds) if seeds is not None else [config.seed] * len(hooks)
     log = config.logging
     started = time.perf_counter()
     members = list(range(len(stack)))  # the original index of each seed still in the stack
@@ -78,6 +98,10 @@ def run_seed_loop(
             counters["train_seconds"] = before[member] + time.perf_counter() - started
             seed_hooks, done = hooks[member], counters["updates"]
             record: dict[str, Any] = {}
+            reason = restart.restart_reason(config, counters, result)
+            if reason is not None:
+                _restart_member(stack, position, seeds[member])
+                record["restart"] = reason
             if done % log.quick_eval_every == 0:
                 record.update(seed_hooks.quick_eval(stack.arrays(position)))
             if done % log.log_every == 0 or record or done == config.budget.updates:

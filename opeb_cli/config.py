@@ -447,6 +447,25 @@ class EbConfig(_Section):
     )
 
 
+class RestartConfig(_Section):
+    """Re-draw a learner whose reward functions collapsed (docs/algorithm.md, "A folded skill
+    map"): ``after`` updates after its start (or its last restart), if the reward's ``log q``
+    is below ``below`` nats, the policy, the skill side, the reward functions and their
+    optimisers are drawn afresh; the replay buffer, observation statistics, random state and
+    counters are kept, so the run still ends at its update budget."""
+
+    below: float | None = Field(
+        None,
+        description=(
+            "log q (nats) below which a run counts as stalled at its check; null never restarts."
+        ),
+    )
+    after: int = Field(
+        250, ge=1, description="Updates after the start (or the last restart) of the check."
+    )
+    max: int = Field(2, ge=0, le=100, description="Restarts at most, in one run.")
+
+
 class LoggingConfig(_Section):
     log_every: int = Field(10, ge=1, description="Updates between log lines and metric records.")
     quick_eval_every: int = Field(
@@ -491,6 +510,7 @@ class Config(_Section):
     eb: EbConfig = EbConfig()
     vic: VicConfig = VicConfig()
     gcrl: GcrlConfig = GcrlConfig()
+    restart: RestartConfig = RestartConfig()
     logging: LoggingConfig = LoggingConfig()
 
     @model_validator(mode="after")
@@ -522,6 +542,15 @@ class Config(_Section):
             raise ValueError(
                 f"estimator paper is OPEB's; the {self.algo} baseline does not read it (use "
                 "algo opeb, or an estimator of another preset)"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _restart_is_opeb_only(self) -> Config:
+        if self.algo != "opeb" and self.restart.below is not None:
+            raise ValueError(
+                f"restart.below applies to algo opeb only; the {self.algo} baseline has no "
+                "reward functions to re-draw (set it to null)"
             )
         return self
 

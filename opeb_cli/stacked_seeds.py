@@ -194,6 +194,7 @@ def _train_group(
                     group[0].config,
                     hooks,
                     resumed=group[0].resume is not None,
+                    seeds=[plan.seed for plan in group],
                 )
         finally:
             stop.hooks = []

@@ -226,6 +226,8 @@ class RunHooks:
         row = jsonable(metrics)
         self._metrics.write(json.dumps(row, allow_nan=False) + "\n")
         self._metrics.flush()
+        if isinstance(row.get("restart"), str):
+            self.console.print(f"restart: {row['restart']}", markup=False, highlight=False)
         if self.tensorboard is not None:
             self.tensorboard.record(row)
         self._latest.update(

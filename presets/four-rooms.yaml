@@ -6,7 +6,9 @@
 # skill cube three times wider (skill_side.initial 3), so the first phases already vary along
 # both skill dimensions; and the first 200 updates' replay KL is free up to 2 nats, falling to 0
 # (reward.kl_free_nats over kl_free_steps), so the latent model can carry information about the
-# actions before the abstraction has learned to follow it.
+# actions before the abstraction has learned to follow it. A draw whose skill map stays folded
+# still stalls (log q near 1 nat); 250 updates in, such a run draws its policy and reward
+# functions afresh, at most twice (restart.*; docs/algorithm.md, "A folded skill map").
 description: Four rooms, pathwise gradient of the reward, 2,000 updates (a few minutes on a CPU core).
 env: four-rooms
 estimator: pathwise
@@ -31,6 +33,10 @@ reward:
   latent_min_log_std: -4.0
   kl_free_nats: 2.0
   kl_free_steps: 8000
+restart:
+  below: 2.5
+  after: 250
+  max: 2
 logging:
   log_every: 50
   quick_eval_every: 250

@@ -126,6 +126,7 @@ class Learner:
 
     def __init__(self, config: Config, devices: list[Any] | None = None) -> None:
         self.config = config
+        self.devices = devices
         self.env = get_environment(config.env)
         self.problem = make_problem(config, self.env)
         self.mesh = copies_mesh(config, devices)
@@ -183,6 +184,11 @@ class Learner:
         self.key = self._place(jnp.asarray(key))
         restore_counters(self.counters, counters)
         return note
+
+    def fresh_arrays(self, seed: int) -> dict[str, np.ndarray]:
+        """The initial state of this config trained with ``seed`` (a restart's,
+        :mod:`backends.restart`), in the checkpoint layout."""
+        return Learner(self.config.model_copy(update={"seed": seed}), self.devices).arrays()
 
     def _next_key(self) -> jax.Array:
         self.key, key = jax.random.split(self.key)

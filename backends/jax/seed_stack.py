@@ -61,6 +61,9 @@ class SeedStack:
         self.env = template.env
         self.n_theta = template.n_theta
         self.counters = [learner.counters for learner in learners]
+        self.configs = [learner.config for learner in learners]
+        self._devices = template.devices
+        self._template_state = template.state
         self._names = state_io.leaf_names(template.state)
         self.state = _stack([learner.state for learner in learners])
         self.keys = jnp.stack([learner.key for learner in learners])
@@ -132,6 +135,22 @@ class SeedStack:
         self.state = jax.tree_util.tree_map(lambda leaf: leaf[picked], self.state)
         self.keys = self.keys[picked]
         self.counters = [self.counters[index] for index in indices]
+        self.configs = [self.configs[index] for index in indices]
+        self._host = None
+
+    def fresh_arrays(self, index: int, seed: int) -> dict[str, np.ndarray]:
+        """Seed ``index``'s config trained with ``seed`` instead: its initial state (a
+        restart's, :mod:`backends.restart`), in the checkpoint layout."""
+        config = self.configs[index].model_copy(update={"seed": seed})
+        return Learner(config, self._devices).arrays()
+
+    def restore(self, index: int, arrays: dict[str, np.ndarray]) -> None:
+        """Replace seed ``index``'s state and key by ``arrays`` (the checkpoint layout)."""
+        single = state_io.arrays_to_state(self._template_state, arrays)
+        self.state = jax.tree_util.tree_map(
+            lambda stacked, leaf: stacked.at[index].set(leaf), self.state, single
+        )
+        self.keys = self.keys.at[index].set(jnp.asarray(arrays[RNG_KEY], self.keys.dtype))
         self._host = None
 
     def arrays(self, index: int) -> dict[str, np.ndarray]:

@@ -168,6 +168,11 @@ class Learner:
         restore_counters(self.counters, counters)
         return note
 
+    def fresh_arrays(self, seed: int) -> dict[str, np.ndarray]:
+        """The initial state of this config trained with ``seed`` (a restart's,
+        :mod:`backends.restart`), in the checkpoint layout."""
+        return Learner(self.config.model_copy(update={"seed": seed}), self.device).arrays()
+
     def interact(self) -> dict[str, float]:
         """Phase 1: execute one batch of skills (greedily, or some by perturbed skillsets)."""
         state, env = self.state, self.env

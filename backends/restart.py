@@ -1,0 +1,79 @@
+"""Restarting a stalled OPEB learner (``restart.*``), the same way for every backend.
+
+Some draws of the initial state stall on four-rooms (``docs/algorithm.md``, "A folded skill
+map"): the skill map folds, two regions of the skill cube end on the same states, the latent
+channel collapses and the reward's ``log q`` stays near 1 nat for the rest of the run, where a
+learning run is above 3.4 after 250 updates. A fresh draw then learns. So ``restart.after``
+updates after its start (or its last restart) a run whose ``log q`` is below ``restart.below``
+draws its policy, skill side, reward functions and all their optimiser states afresh, from a
+seed derived from its own and the restart's number (:func:`restart_seed`), at most
+``restart.max`` times. What it has measured stays: the replay buffer, the observation
+statistics, the random state and the counters (every skill executed still counts, and the run
+still ends at its update budget).
+
+The decision reads the metrics of one update, which every process of a run shares, and two
+counters kept in the checkpoint (``restarts``, ``restarted_at``), so a resumed run restarts
+exactly where an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from opeb_cli.checkpoint import RNG_KEY
+from opeb_cli.config import Config
+
+KEPT_PREFIXES = ("replay.", "reward.obs_mean", "reward.obs_std")  # what a restart keeps
+RESTART_COUNTERS = (("restarts", int), ("restarted_at", int))
+
+
+def restart_seed(seed: int, restarts: int) -> int:
+    """The seed of restart number ``restarts`` (1, 2, ...) of a run of ``seed``: 32 bits from
+    NumPy's ``SeedSequence`` of both, so no two restarts and no plain seed share a stream by
+    construction of the user's seeds 0, 1, 2, ..."""
+    return int(np.random.SeedSequence([seed, restarts, 0x0EEB]).generate_state(1)[0])
+
+
+def restart_reason(
+    config: Config, counters: dict[str, Any], metrics: dict[str, float]
+) -> str | None:
+    """Why the run should restart after the update just counted in ``counters``; ``None`` when
+    it should not (restarts off, none left, not the check's update, or ``log q`` high enough)."""
+    settings = config.restart
+    if settings.below is None or config.algo != "opeb":
+        return None
+    restarts = int(counters.get("restarts", 0))
+    if restarts >= settings.max:
+        return None
+    if counters["updates"] - int(counters.get("restarted_at", 0)) != settings.after:
+        return None
+    log_q = metrics.get("log_q")
+    if log_q is None or log_q >= settings.below:
+        return None
+    return (
+        f"log q {log_q:.2f} < restart.below {settings.below:g} nats at update "
+        f"{counters['updates']}: policy, skill side and reward functions drawn afresh "
+        f"(restart {restarts + 1} of at most {settings.max})"
+    )
+
+
+def restarted_arrays(
+    current: dict[str, np.ndarray], fresh: dict[str, np.ndarray]
+) -> dict[str, np.ndarray]:
+    """``current`` with every array but the replay buffer, the observation statistics and the
+    random state taken from ``fresh`` (a new learner's initial arrays, the same layout)."""
+    if set(current) != set(fresh):
+        missing = sorted(set(current) ^ set(fresh))[:3]
+        raise ValueError(f"a restart's fresh state has another layout (differs in {missing})")
+    return {
+        name: value if name == RNG_KEY or name.startswith(KEPT_PREFIXES) else fresh[name]
+        for name, value in current.items()
+    }
+
+
+def count_restart(counters: dict[str, Any]) -> None:
+    """Record in ``counters`` that the run restarted after its current update."""
+    counters["restarts"] = int(counters.get("restarts", 0)) + 1
+    counters["restarted_at"] = int(counters["updates"])
