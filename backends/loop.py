@@ -102,12 +102,16 @@ def run_loop(
         learner.counters["train_seconds"] = seconds_before + time.perf_counter() - started
         done = learner.counters["updates"]
         record: dict[str, Any] = {}
-        reason = restart.restart_reason(config, learner.counters, metrics)
-        if reason is not None:
-            restart_learner(learner, config)
-            record["restart"] = reason
         if done % log.quick_eval_every == 0:
             record.update(hooks.quick_eval(learner.arrays()))
+        reason = restart.restart_reason(config, learner.counters, {**metrics, **record})
+        if agree is not None and config.restart.below is not None:
+            restart_now = agree(reason is not None)  # process 0's decision, for every process
+        else:
+            restart_now = reason is not None
+        if restart_now:
+            restart_learner(learner, config)
+            record["restart"] = reason or "process 0 restarted the run"
         if done % log.log_every == 0 or record or done == config.budget.updates:
             hooks.record({**learner.counters, "n_theta": learner.n_theta, **metrics, **record})
         if done % log.checkpoint_every == 0:

@@ -11,9 +11,11 @@ seed derived from its own and the restart's number (:func:`restart_seed`), at mo
 statistics, the random state and the counters (every skill executed still counts, and the run
 still ends at its update budget).
 
-The decision reads the metrics of one update, which every process of a run shares, and two
-counters kept in the checkpoint (``restarts``, ``restarted_at``), so a resumed run restarts
-exactly where an uninterrupted one would.
+The check reads ``restart.metric``: the reward's ``log q`` of that update (``four-rooms``), or
+the nats of the quick evaluation made at that update (``quick_nats``; four-rooms-pick-place,
+whose stalled seeds have an ordinary ``log q``). The decision and two counters kept in the
+checkpoint (``restarts``, ``restarted_at``) make a resumed run restart exactly where an
+uninterrupted one would; in a run of several processes process 0 decides for all.
 """
 
 from __future__ import annotations
@@ -40,7 +42,8 @@ def restart_reason(
     config: Config, counters: dict[str, Any], metrics: dict[str, float]
 ) -> str | None:
     """Why the run should restart after the update just counted in ``counters``; ``None`` when
-    it should not (restarts off, none left, not the check's update, or ``log q`` high enough)."""
+    it should not (restarts off, none left, not the check's update, or ``restart.metric`` high
+    enough in ``metrics``: that update's metrics with its quick evaluation's, if any)."""
     settings = config.restart
     if settings.below is None or config.algo != "opeb":
         return None
@@ -49,11 +52,12 @@ def restart_reason(
         return None
     if counters["updates"] - int(counters.get("restarted_at", 0)) != settings.after:
         return None
-    log_q = metrics.get("log_q")
-    if log_q is None or log_q >= settings.below:
+    value = metrics.get(settings.metric)
+    if value is None or value >= settings.below:
         return None
+    name = "log q" if settings.metric == "log_q" else "quick nats"
     return (
-        f"log q {log_q:.2f} < restart.below {settings.below:g} nats at update "
+        f"{name} {value:.2f} < restart.below {settings.below:g} nats at update "
         f"{counters['updates']}: policy, skill side and reward functions drawn afresh "
         f"(restart {restarts + 1} of at most {settings.max})"
     )

@@ -98,12 +98,12 @@ def run_seed_loop(
             counters["train_seconds"] = before[member] + time.perf_counter() - started
             seed_hooks, done = hooks[member], counters["updates"]
             record: dict[str, Any] = {}
-            reason = restart.restart_reason(config, counters, result)
+            if done % log.quick_eval_every == 0:
+                record.update(seed_hooks.quick_eval(stack.arrays(position)))
+            reason = restart.restart_reason(config, counters, {**result, **record})
             if reason is not None:
                 _restart_member(stack, position, seeds[member])
                 record["restart"] = reason
-            if done % log.quick_eval_every == 0:
-                record.update(seed_hooks.quick_eval(stack.arrays(position)))
             if done % log.log_every == 0 or record or done == config.budget.updates:
                 seed_hooks.record({**counters, "n_theta": stack.n_theta, **result, **record})
             if done % log.checkpoint_every == 0:

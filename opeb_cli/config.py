@@ -448,16 +448,24 @@ class EbConfig(_Section):
 
 
 class RestartConfig(_Section):
-    """Re-draw a learner whose reward functions collapsed (docs/algorithm.md, "A folded skill
-    map"): ``after`` updates after its start (or its last restart), if the reward's ``log q``
-    is below ``below`` nats, the policy, the skill side, the reward functions and their
-    optimisers are drawn afresh; the replay buffer, observation statistics, random state and
-    counters are kept, so the run still ends at its update budget."""
+    """Re-draw a learner that stalled (docs/algorithm.md, "A folded skill map"): ``after``
+    updates after its start (or its last restart), if ``metric`` (the reward's ``log q``, or
+    the quick evaluation's nats) is below ``below``, the policy, the skill side, the reward
+    functions and their optimisers are drawn afresh; the replay buffer, observation
+    statistics, random state and counters are kept, so the run still ends at its budget."""
 
+    metric: Literal["log_q", "quick_nats"] = Field(
+        "log_q",
+        description=(
+            "What the check reads: the reward's log q of that update, or the quick evaluation's "
+            "nats (then restart.after must be a multiple of logging.quick_eval_every)."
+        ),
+    )
     below: float | None = Field(
         None,
         description=(
-            "log q (nats) below which a run counts as stalled at its check; null never restarts."
+            "The metric's value (nats) below which a run counts as stalled at its check; null "
+            "never restarts."
         ),
     )
     after: int = Field(
@@ -551,6 +559,16 @@ class Config(_Section):
             raise ValueError(
                 f"restart.below applies to algo opeb only; the {self.algo} baseline has no "
                 "reward functions to re-draw (set it to null)"
+            )
+        if (
+            self.restart.below is not None
+            and self.restart.metric == "quick_nats"
+            and self.restart.after % self.logging.quick_eval_every
+        ):
+            raise ValueError(
+                f"restart.metric quick_nats reads the quick evaluation, made every "
+                f"logging.quick_eval_every={self.logging.quick_eval_every} updates; "
+                f"restart.after={self.restart.after} must be a multiple of it"
             )
         return self
 

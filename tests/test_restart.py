@@ -80,6 +80,18 @@ def test_the_decision_reads_log_q_at_the_check_only():
     assert restart.restart_reason(off, {"updates": 250}, low) is None
 
 
+def test_the_decision_can_read_the_quick_evaluation():
+    sets = ("restart.metric=quick_nats", "restart.below=4.7", "restart.after=250")
+    config = _config("jax", "logging.quick_eval_every=250", *sets)
+    assert "quick nats 4.08" in restart.restart_reason(
+        config, {"updates": 250}, {"log_q": 6.0, "quick_nats": 4.08}
+    )
+    assert restart.restart_reason(config, {"updates": 250}, {"quick_nats": 5.2}) is None
+    assert restart.restart_reason(config, {"updates": 250}, {"log_q": 1.0}) is None
+    with pytest.raises(ValueError, match="must be a multiple of it"):
+        _config("jax", "logging.quick_eval_every=100", *sets)
+
+
 def test_a_restart_keeps_the_replay_statistics_and_random_state_only():
     current = {
         "policy.theta": np.ones(3),
