@@ -100,6 +100,12 @@ def split_lines(config: Config, preset: str, parts: int, part_name: str) -> list
             "the whole update on its first device (process 0 writes the run), so more devices "
             "do not make it faster",
         ]
+    if config.estimator == "paper" and part_name == "rank":
+        return [
+            f"preset {preset}: {copies:,} copies (one per policy parameter); torch's paper "
+            "estimator does not split them: every rank computes all of them (the same numbers on "
+            "each), so more ranks do not make it faster (JAX shards them over devices)",
+        ]
     padded = padded_copies(copies, parts)
     what = (
         "one per policy parameter"

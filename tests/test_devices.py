@@ -128,6 +128,19 @@ def test_devices_reports_torch_ranks_from_world_size(monkeypatch: pytest.MonkeyP
     assert "rank 2: copies 328-490 (163 + 1 padding)" in result.output
 
 
+def test_devices_says_torch_ranks_do_not_split_the_paper_copies(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    pytest.importorskip("torch")
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    result = CliRunner().invoke(
+        app, ["devices", "--backend", "torch", "--preset", "four-rooms-paper"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "every rank computes all of them" in result.output
+    assert "rank 1: copies" not in result.output
+
+
 @pytest.mark.slow
 def test_one_update_on_four_devices_equals_the_single_device_update(tmp_path: Path) -> None:
     pytest.importorskip("jax")
