@@ -8,7 +8,8 @@
 # and the skill cube starts three times wider (skill_side.initial 3), so that mixed grips survive
 # the first updates' contraction of the skillset: every training seed 0-5 then carries the object
 # (README, docs/algorithm.md). Seeds outside them can still settle without carrying (docs/algorithm.md,
-# "Seeds that never grip both ways").
+# "Seeds that never grip both ways"); such a run's quick evaluation reads under 4.8 nats at update
+# 300, so it then draws its policy and reward functions afresh, at most twice (restart.*).
 description: Four rooms pick-and-place, pathwise gradient of the reward, 2,000 updates.
 env: four-rooms-pick-place
 estimator: pathwise
@@ -33,7 +34,12 @@ reward:
   batch: 128
   latent_min_log_std: -4.0
   kl_warmup_steps: 8000
+restart:
+  metric: quick_nats
+  below: 4.8
+  after: 300
+  max: 2
 logging:
   log_every: 50
-  quick_eval_every: 250
+  quick_eval_every: 300
   checkpoint_every: 250
