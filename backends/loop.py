@@ -74,7 +74,9 @@ def restart_learner(learner: LoopLearner, config: Config) -> None:
     keeping its replay, observation statistics, random state and counters."""
     counters = learner.counters
     seed = restart.restart_seed(config.seed, int(counters.get("restarts", 0)) + 1)
-    arrays = restart.restarted_arrays(learner.arrays(), learner.fresh_arrays(seed))
+    arrays = restart.restarted_arrays(
+        learner.arrays(), learner.fresh_arrays(seed), config.restart.keep_replay
+    )
     restart.count_restart(counters)
     learner.restore(arrays, dict(counters))
 

@@ -64,15 +64,17 @@ def restart_reason(
 
 
 def restarted_arrays(
-    current: dict[str, np.ndarray], fresh: dict[str, np.ndarray]
+    current: dict[str, np.ndarray], fresh: dict[str, np.ndarray], keep_replay: bool = True
 ) -> dict[str, np.ndarray]:
-    """``current`` with every array but the replay buffer, the observation statistics and the
-    random state taken from ``fresh`` (a new learner's initial arrays, the same layout)."""
+    """``current`` with every array but the replay buffer (unless ``keep_replay`` is false),
+    the observation statistics and the random state taken from ``fresh`` (a new learner's
+    initial arrays, the same layout)."""
+    kept = KEPT_PREFIXES if keep_replay else KEPT_PREFIXES[1:]
     if set(current) != set(fresh):
         missing = sorted(set(current) ^ set(fresh))[:3]
         raise ValueError(f"a restart's fresh state has another layout (differs in {missing})")
     return {
-        name: value if name == RNG_KEY or name.startswith(KEPT_PREFIXES) else fresh[name]
+        name: value if name == RNG_KEY or name.startswith(kept) else fresh[name]
         for name, value in current.items()
     }
 

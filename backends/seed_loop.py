@@ -54,12 +54,13 @@ class SeedOutcome:
     error: Exception | None = None
 
 
-def _restart_member(stack: StackedSeeds, position: int, seed: int) -> None:
+def _restart_member(stack: StackedSeeds, position: int, seed: int, config: Config) -> None:
     """Draw seed ``position``'s policy, skill side and reward functions afresh (``restart.*``)."""
     counters = stack.counters[position]
     fresh_seed = restart.restart_seed(seed, int(counters.get("restarts", 0)) + 1)
     fresh = stack.fresh_arrays(position, fresh_seed)
-    stack.restore(position, restart.restarted_arrays(stack.arrays(position), fresh))
+    keep = config.restart.keep_replay
+    stack.restore(position, restart.restarted_arrays(stack.arrays(position), fresh, keep))
     restart.count_restart(counters)
 
 
@@ -102,7 +103,7 @@ def run_seed_loop(
                 record.update(seed_hooks.quick_eval(stack.arrays(position)))
             reason = restart.restart_reason(config, counters, {**result, **record})
             if reason is not None:
-                _restart_member(stack, position, seeds[member])
+                _restart_member(stack, position, seeds[member], config)
                 record["restart"] = reason
             if done % log.log_every == 0 or record or done == config.budget.updates:
                 seed_hooks.record({**counters, "n_theta": stack.n_theta, **result, **record})

@@ -472,6 +472,13 @@ class RestartConfig(_Section):
         250, ge=1, description="Updates after the start (or the last restart) of the check."
     )
     max: int = Field(2, ge=0, le=100, description="Restarts at most, in one run.")
+    keep_replay: bool = Field(
+        True,
+        description=(
+            "Keep the replay buffer through a restart (false: the fresh draw starts from an "
+            "empty buffer, as a new run does)."
+        ),
+    )
 
 
 class LoggingConfig(_Section):
