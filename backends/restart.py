@@ -7,9 +7,10 @@ learning run is above 3.4 after 250 updates. A fresh draw then learns. So ``rest
 updates after its start (or its last restart) a run whose ``log q`` is below ``restart.below``
 draws its policy, skill side, reward functions and all their optimiser states afresh, from a
 seed derived from its own and the restart's number (:func:`restart_seed`), at most
-``restart.max`` times. What it has measured stays: the replay buffer, the observation
-statistics, the random state and the counters (every skill executed still counts, and the run
-still ends at its update budget).
+``restart.max`` times. What it has measured stays: the replay buffer (unless
+``restart.keep_replay`` is false: on four-rooms-pick-place a kept buffer of one-sided grips made
+the fresh draws lock too), the observation statistics, the random state and the counters (every
+skill executed still counts, and the run still ends at its update budget).
 
 The check reads ``restart.metric``: the reward's ``log q`` of that update (``four-rooms``), or
 the nats of the quick evaluation made at that update (``quick_nats``; four-rooms-pick-place,

@@ -9,7 +9,8 @@
 # the first updates' contraction of the skillset: every training seed 0-5 then carries the object
 # (README, docs/algorithm.md). Seeds outside them can still settle without carrying (docs/algorithm.md,
 # "Seeds that never grip both ways"); such a run's quick evaluation reads under 4.8 nats at update
-# 300, so it then draws its policy and reward functions afresh, at most twice (restart.*).
+# 300, so it then draws its policy and reward functions afresh from an empty replay buffer, at
+# most twice (restart.*; a replay kept from the stalled draw made both redraws measured stall).
 description: Four rooms pick-and-place, pathwise gradient of the reward, 2,000 updates.
 env: four-rooms-pick-place
 estimator: pathwise
@@ -39,6 +40,7 @@ restart:
   below: 4.8
   after: 300
   max: 2
+  keep_replay: false
 logging:
   log_every: 50
   quick_eval_every: 300

@@ -105,6 +105,8 @@ def test_a_restart_keeps_the_replay_statistics_and_random_state_only():
     merged = restart.restarted_arrays(current, fresh)
     kept = {name for name, value in merged.items() if value.any()}
     assert kept == {"reward.obs_mean", "replay.a", RNG_KEY}
+    emptied = restart.restarted_arrays(current, fresh, keep_replay=False)
+    assert {name for name, value in emptied.items() if value.any()} == {"reward.obs_mean", RNG_KEY}
     with pytest.raises(ValueError, match="another layout"):
         restart.restarted_arrays(current, {**fresh, "extra": np.zeros(1)})
 
