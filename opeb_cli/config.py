@@ -465,7 +465,7 @@ class RestartConfig(_Section):
         None,
         description=(
             "The metric's value (nats) below which a run counts as stalled at its check; null "
-            "never restarts."
+            "never restarts. OPEB's only: the baselines (algo eb, vic, gcrl) never restart."
         ),
     )
     after: int = Field(
@@ -561,12 +561,7 @@ class Config(_Section):
         return self
 
     @model_validator(mode="after")
-    def _restart_is_opeb_only(self) -> Config:
-        if self.algo != "opeb" and self.restart.below is not None:
-            raise ValueError(
-                f"restart.below applies to algo opeb only; the {self.algo} baseline has no "
-                "reward functions to re-draw (set it to null)"
-            )
+    def _restart_reads_its_check(self) -> Config:
         if (
             self.restart.below is not None
             and self.restart.metric == "quick_nats"

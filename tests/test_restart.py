@@ -116,9 +116,9 @@ def test_restart_seeds_differ_by_seed_and_by_restart():
     assert len(seeds) == 60 and all(0 <= s < 2**32 for s in seeds)
 
 
-def test_restart_is_opeb_only():
-    with pytest.raises(ValueError, match="restart.below applies to algo opeb only"):
-        Config(algo="vic", restart={"below": 2.0})
+def test_baselines_never_restart():
+    config = Config(algo="vic", restart={"below": 2.0, "after": 250})
+    assert restart.restart_reason(config, {"updates": 250}, {"log_q": -1.0}) is None
 
 
 @pytest.mark.parametrize("backend", ["jax", "torch"])
