@@ -73,11 +73,9 @@ def restart_learner(learner: LoopLearner, config: Config) -> None:
     """Draw ``learner``'s policy, skill side and reward functions afresh (``restart.*``),
     keeping its replay, observation statistics, random state and counters."""
     counters = learner.counters
-    seed = restart.restart_seed(config.seed, int(counters.get("restarts", 0)) + 1)
-    arrays = restart.restarted_arrays(
-        learner.arrays(), learner.fresh_arrays(seed), config.restart.keep_replay
+    arrays = restart.restart_state(
+        learner.arrays(), counters, config.seed, learner.fresh_arrays, config.restart.keep_replay
     )
-    restart.count_restart(counters)
     learner.restore(arrays, dict(counters))
 
 

@@ -21,6 +21,7 @@ uninterrupted one would; in a run of several processes process 0 decides for all
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -84,3 +85,19 @@ def count_restart(counters: dict[str, Any]) -> None:
     """Record in ``counters`` that the run restarted after its current update."""
     counters["restarts"] = int(counters.get("restarts", 0)) + 1
     counters["restarted_at"] = int(counters["updates"])
+
+
+def restart_state(
+    current: dict[str, np.ndarray],
+    counters: dict[str, Any],
+    seed: int,
+    fresh_arrays: Callable[[int], dict[str, np.ndarray]],
+    keep_replay: bool,
+) -> dict[str, np.ndarray]:
+    """The arrays a run of ``seed`` continues from after its next restart: a fresh draw from
+    :func:`restart_seed` (``fresh_arrays(seed)``), what was measured kept
+    (:func:`restarted_arrays`); the restart is counted in ``counters``."""
+    fresh = fresh_arrays(restart_seed(seed, int(counters.get("restarts", 0)) + 1))
+    arrays = restarted_arrays(current, fresh, keep_replay)
+    count_restart(counters)
+    return arrays

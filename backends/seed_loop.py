@@ -56,12 +56,14 @@ class SeedOutcome:
 
 def _restart_member(stack: StackedSeeds, position: int, seed: int, config: Config) -> None:
     """Draw seed ``position``'s policy, skill side and reward functions afresh (``restart.*``)."""
-    counters = stack.counters[position]
-    fresh_seed = restart.restart_seed(seed, int(counters.get("restarts", 0)) + 1)
-    fresh = stack.fresh_arrays(position, fresh_seed)
-    keep = config.restart.keep_replay
-    stack.restore(position, restart.restarted_arrays(stack.arrays(position), fresh, keep))
-    restart.count_restart(counters)
+    arrays = restart.restart_state(
+        stack.arrays(position),
+        stack.counters[position],
+        seed,
+        lambda fresh_seed: stack.fresh_arrays(position, fresh_seed),
+        config.restart.keep_replay,
+    )
+    stack.restore(position, arrays)
 
 
 def run_seed_loop(

@@ -236,11 +236,7 @@ def test_a_jax_paper_run_resumes_under_torch_and_its_next_update_agrees(jax_pape
         note = tl.restore(arrays, tp.RESUME_COUNTERS)
         assert note is not None and "reseeded" in note
         tp.assert_restored(tl, arrays)
-        key = jax.random.PRNGKey(32)
-        draws = jax_paper_draws(jl, key)
-        jl.state, jax_metrics = jl.update(jl.state, key)
-        assert_close_paper_metrics(jax_metrics, tl.estimator.update(tl.state, draws))
-        tp.assert_close_arrays(jl.arrays(), without_key(tl.arrays()))
+        assert_next_updates_agree(jl, tl, jax.random.PRNGKey(32))
     finally:
         jl.state = start
 
@@ -257,13 +253,17 @@ def test_a_torch_paper_run_resumes_under_jax_and_its_next_update_agrees(jax_pape
         note = jl.restore(arrays, tp.RESUME_COUNTERS)
         assert note is not None and "derived" in note
         tp.assert_restored(jl, arrays)
-        key = jax.random.PRNGKey(35)
-        draws = jax_paper_draws(jl, key)
-        jl.state, jax_metrics = jl.update(jl.state, key)
-        assert_close_paper_metrics(jax_metrics, tl.estimator.update(tl.state, draws))
-        tp.assert_close_arrays(jl.arrays(), without_key(tl.arrays()))
+        assert_next_updates_agree(jl, tl, jax.random.PRNGKey(35))
     finally:
         jl.state, jl.key = start, key_before
+
+
+def assert_next_updates_agree(jl, tl, key) -> None:
+    """One more update on each backend from the same draws: the same metrics and arrays."""
+    draws = jax_paper_draws(jl, key)
+    jl.state, jax_metrics = jl.update(jl.state, key)
+    assert_close_paper_metrics(jax_metrics, tl.estimator.update(tl.state, draws))
+    tp.assert_close_arrays(jl.arrays(), without_key(tl.arrays()))
 
 
 def without_key(arrays: dict) -> dict:
