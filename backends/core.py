@@ -39,6 +39,50 @@ def gaussian_log_prob(x: Array, mean: Array, log_std: Array) -> Array:
     return xp.sum(-0.5 * z * z - log_std - 0.5 * LOG_2PI, axis=-1)
 
 
+def truncated_gaussian_log_prob(
+    x: Array,
+    mean: Array,
+    log_std: Array,
+    half_width: float,
+    log_ndtr: Callable[[Array], Array],
+) -> Array:
+    """Log-density of a diagonal Gaussian truncated to ``[-half_width, half_width]`` per axis
+    (renormalised there), summed over the last axis; ``x`` lies in the box.
+
+    It is the Gaussian's log-density minus the log of its mass inside the box
+    (:func:`box_log_mass`), so for the same ``mean`` and ``log_std`` it is never lower, and a
+    wide one tends to the uniform density of the box. ``log_ndtr`` is the namespace's
+    ``log Phi`` (``jax.scipy.special.log_ndtr``, ``torch.special.log_ndtr``), which the array API
+    does not offer.
+    """
+    return gaussian_log_prob(x, mean, log_std) - box_log_mass(mean, log_std, half_width, log_ndtr)
+
+
+def box_log_mass(
+    mean: Array, log_std: Array, half_width: float, log_ndtr: Callable[[Array], Array]
+) -> Array:
+    """Log of a diagonal Gaussian's mass inside ``[-half_width, half_width]^d`` (last axis)."""
+    xp = array_namespace(mean, log_std)
+    inv_std = xp.exp(-log_std)
+    low = (-half_width - mean) * inv_std
+    high = (half_width - mean) * inv_std
+    return xp.sum(interval_log_mass(low, high, log_ndtr), axis=-1)
+
+
+def interval_log_mass(low: Array, high: Array, log_ndtr: Callable[[Array], Array]) -> Array:
+    """``log(Phi(high) - Phi(low))`` elementwise for ``low < high``, accurate in both tails.
+
+    An interval in the upper tail is mirrored into the lower one (``Phi(-low) - Phi(-high)``,
+    the same mass), where ``log Phi`` keeps its precision; the mirroring acts on the arguments,
+    so no branch that is not taken can put a NaN into the gradient.
+    """
+    xp = array_namespace(low, high)
+    mirror = low > 0
+    low, high = xp.where(mirror, -high, low), xp.where(mirror, -low, high)
+    log_high = log_ndtr(high)
+    return log_high + xp.log(-xp.expm1(log_ndtr(low) - log_high))
+
+
 def gaussian_kl(mean_p: Array, log_std_p: Array, mean_q: Array, log_std_q: Array) -> Array:
     """Closed-form ``KL(N_p || N_q)`` of two diagonal Gaussians, summed over the last axis."""
     xp = array_namespace(mean_p, log_std_p, mean_q, log_std_q)

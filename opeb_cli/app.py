@@ -318,12 +318,12 @@ def evaluate(
     fit: Annotated[
         str,
         typer.Option(
-            help="The posterior fit: legacy (8,000 steps, the protocol of every reported number), "
-            "default (about 4x faster; it can read lower, docs/evaluation.md) or, for flat "
-            "observations, polyak (a moving average of the weights; 3.8-13x faster, read "
-            "0.005-0.072 lower)."
+            help="The posterior fit: default (a Gaussian truncated to the skill cube; "
+            "docs/evaluation.md), legacy (the 8,000-step Gaussian fit of the numbers before it: "
+            "about 4-13x slower, reads lower), short (the former fast default) or, for flat "
+            "observations, polyak (the default's Gaussian)."
         ),
-    ] = "legacy",
+    ] = "default",
     trust_env: TrustEnv = False,
 ) -> None:
     """Measure I^V(Z; S_n) in nats with a fresh posterior (docs/evaluation.md); writes eval.json.

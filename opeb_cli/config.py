@@ -489,6 +489,13 @@ class LoggingConfig(_Section):
     quick_eval_samples: int = Field(
         10000, ge=100, le=MAX_BATCH, description="Fresh skills in a quick I^V check."
     )
+    quick_eval_fit: Literal["default", "short"] = Field(
+        "default",
+        description=(
+            "The posterior fit of a quick check: opeb eval's default, or short (the Gaussian fit "
+            "that was the default before; a restart threshold calibrated on it keeps it)."
+        ),
+    )
     checkpoint_every: int = Field(50, ge=1, description="Updates between checkpoints.")
     keep_checkpoints: int = Field(
         3,

@@ -191,11 +191,15 @@ def evaluate_skillset(
 
 
 def quick_evaluate(
-    skillset: SkillsetLike, samples: int, seed: int, backend: str = "jax"
+    skillset: SkillsetLike,
+    samples: int,
+    seed: int,
+    backend: str = "jax",
+    fit: str | FitSettings = "default",
 ) -> EvalResult:
-    """The same protocol and the same fit on fewer samples: a point of a training-time curve,
-    comparable with the final ``opeb eval`` of the same checkpoint."""
-    return evaluate_skillset(skillset, samples, seed, backend)
+    """The same protocol and (by default) the same fit on fewer samples: a point of a
+    training-time curve, comparable with the final ``opeb eval`` of the same checkpoint."""
+    return evaluate_skillset(skillset, samples, seed, backend, fit)
 
 
 def score_samples(

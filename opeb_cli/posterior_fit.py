@@ -3,17 +3,24 @@
 :mod:`opeb_cli.evaluation` owns the protocol (samples, split, standardisation, nats). This module
 owns everything of the posterior fit that is the same whatever framework runs it:
 
-- its settings (:class:`FitSettings`): the network, the optimiser's schedule, the batch, how
-  often the validation split is scored and when the fit stops. Two are named in :data:`FITS`
-  (flat observations) and :data:`IMAGE_FITS` (images): ``default`` and ``legacy`` (the fixed
-  8,000-step fit the project used before, kept so that ``benchmarks/eval_speed.py`` can measure
-  both side by side); flat observations also have ``polyak`` (:data:`POLYAK`, the weights'
-  moving average);
+- its settings (:class:`FitSettings`): the network, the posterior's family, the optimiser's
+  schedule, the batch, how often the validation split is scored and when the fit stops. The
+  named ones are in :data:`FITS` (flat observations) and :data:`IMAGE_FITS` (images):
+  ``default``, ``legacy`` (the fixed 8,000-step Gaussian fit behind the project's earlier
+  numbers, kept so that ``benchmarks/eval_speed.py`` can measure both side by side) and
+  ``short`` (the fast Gaussian fit that was the default before); flat observations also have
+  ``polyak`` (the default's Gaussian: the weights' moving average, :data:`POLYAK`);
 - the network: a ReLU MLP ending in a Gaussian head (mean, log std), after, for image
   observations, an encoder: ``pointwise`` (the legacy 1x1 ReLU convolutions and a spatial
-  soft-argmax, :func:`backends.core.pixel_encoder_apply`) or ``keypoints`` (3x3 and 1x1
+  soft-argmax, :func:`backends.core.pixel_encoder_apply`), ``keypoints`` (3x3 and 1x1
   convolutions whose last maps each give a soft-argmax position and a peak value,
-  :func:`backends.core.keypoint_encoder_apply`);
+  :func:`backends.core.keypoint_encoder_apply`) or ``both`` side by side (the image default);
+- the posterior's family (``head``): a diagonal Gaussian, or (the default) the same Gaussian
+  truncated to the cube ``[-1/2, 1/2]^d`` that ``u = z / l`` fills
+  (:func:`backends.core.truncated_gaussian_log_prob`): a valid density on the skills' known
+  support, so it is still a lower bound on ``I(Z; S_n)``, and a tighter one: for the same outputs
+  its log-density is never lower, and it can be the uniform density where an observation says
+  nothing of a skill coordinate (a Gaussian then loses 0.18 nats per coordinate);
 - its initial weights and biases, uniform in ``+-1/sqrt(fan_in)``, and every minibatch's indices
   (drawn with replacement), all from one NumPy generator seeded by the evaluation seed;
 - the loop: AdamW steps (weight decay 0 is Adam) with a step size that optionally rises linearly
@@ -60,7 +67,9 @@ class FitSettings:
 
     name: str
     hidden: tuple[int, ...]
-    encoder: Literal["pointwise", "keypoints"]  # used only for image observations
+    # used only for image observations; ``both`` reads the image through a pointwise encoder of
+    # POINTWISE_CHANNELS and a keypoint one of encoder_channels side by side
+    encoder: Literal["pointwise", "keypoints", "both"]
     encoder_channels: tuple[int, ...]  # the encoder's layers' output channels
     encoder_kernels: tuple[int, ...]  # keypoints: each layer's kernel, 3 (3x3) or 1 (1x1)
     learning_rate: float
@@ -76,6 +85,12 @@ class FitSettings:
     # scored in place of the weights themselves; 0: none (the weights are what is kept)
     ema: float = 0.0
     activation: Literal["relu", "silu"] = "relu"  # the MLP's, between its layers
+    # the posterior's family: a diagonal Gaussian, or the same Gaussian truncated to the skill
+    # cube (renormalised there; never a lower log-density for the same outputs)
+    head: Literal["gaussian", "truncated"] = "gaussian"
+    # with the truncated head, this fraction of ``max_steps`` first descends the plain Gaussian's
+    # loss (the same outputs); validation, keeping and scoring use the truncated density always
+    gaussian_start: float = 0.0
 
     def replace(self, **changes: Any) -> FitSettings:
         """A copy with ``changes``; the name gets a ``*`` when anything changed."""
@@ -106,8 +121,10 @@ LEGACY = FitSettings(
     min_steps=8000,
     patience=0,
 )
-DEFAULT = FitSettings(
-    name="default",
+# The fast Gaussian fit that was the default before the truncated head (and served the quick
+# checks during training): 0.09 to 0.16 nats below `legacy` on four of six checkpoints.
+SHORT = FitSettings(
+    name="short",
     hidden=(256, 256, 256),
     encoder="pointwise",
     encoder_channels=(16, 16),
@@ -122,22 +139,41 @@ DEFAULT = FitSettings(
     patience=5,
 )
 # Images: each step also runs the encoder, so fewer, larger steps keep the fit within its time.
-# The keypoint encoder (encoder="keypoints", encoder_kernels=(3, 1, 1), encoder_channels=(16, 16,
-# 16)) reads 0.53 nats more on a qr-nav checkpoint but 1.7 less on a qr-pick-place one
-# (docs/evaluation.md), so the pointwise encoder stays the default.
-DEFAULT_IMAGES = DEFAULT.replace(
-    name="default", learning_rate=4e-3, max_steps=5000, min_steps=3800
-)
-# Flat observations only: the default's network with the weights' moving average (ema) scored in
-# their place, minibatches of 64 and checks every 200 steps. Side by side (docs/evaluation.md) it
-# read 0.005 nats below the legacy fit on a four-rooms checkpoint in a thirteenth of its time, but
-# 0.033 and 0.072 below on a four-rooms-pick-place one (evaluation seeds 0 and 1; 4.6 and 3.8
-# times faster), so it is selectable, not the default; not measured on images.
-POLYAK = DEFAULT.replace(
+SHORT_IMAGES = SHORT.replace(name="short", learning_rate=4e-3, max_steps=5000, min_steps=3800)
+# Flat observations only: the short fit's network with the weights' moving average (ema) scored
+# in their place, minibatches of 64 and checks every 200 steps; a Gaussian. It read 0.005 nats
+# below `legacy` on a four-rooms checkpoint but 0.033 and 0.072 below on a four-rooms-pick-place
+# one (docs/evaluation.md).
+POLYAK = SHORT.replace(
     name="polyak", ema=0.999, batch=64, max_steps=6000, min_steps=4500, eval_every=200
 )
-FITS = {"default": DEFAULT, "legacy": LEGACY, "polyak": POLYAK}
-IMAGE_FITS = {"default": DEFAULT_IMAGES, "legacy": LEGACY}
+# The default, flat observations: `polyak` with the Gaussian truncated to the skill cube, whose
+# first half descends the plain Gaussian's loss (from the start, the truncated loss can settle
+# with means far outside the cube; measured on an image task). The truncation is a tighter
+# family, not a looser fit (docs/evaluation.md).
+DEFAULT = POLYAK.replace(
+    name="default", head="truncated", gaussian_start=0.5, max_steps=5000, min_steps=3800
+)
+# The default, images: the truncated head as for flat observations, reading each image through
+# the pointwise encoder and a keypoint one (a 3x3 convolution, two 1x1; each last map's soft-argmax
+# position and peak) side by side: either alone read lower on one of the two image tasks. 2,500
+# steps of 128 at 4e-3 keep it within a quarter of the legacy fit's time; it is not converged
+# (docs/evaluation.md): `long`, twice the steps, reads up to 0.6 nats more in twice the time.
+DEFAULT_IMAGES = SHORT_IMAGES.replace(
+    name="default",
+    head="truncated",
+    gaussian_start=0.5,
+    encoder="both",
+    encoder_channels=(16, 16, 16),
+    encoder_kernels=(3, 1, 1),
+    max_steps=2500,
+    min_steps=1900,
+)
+LONG_IMAGES = DEFAULT_IMAGES.replace(name="long", max_steps=5000, min_steps=3800)
+FITS = {"default": DEFAULT, "legacy": LEGACY, "polyak": POLYAK, "short": SHORT}
+IMAGE_FITS = {
+    "default": DEFAULT_IMAGES, "legacy": LEGACY, "long": LONG_IMAGES, "short": SHORT_IMAGES
+}
 
 
 class UnknownFitError(ValueError):
@@ -162,10 +198,14 @@ def get_fit(fit: str | FitSettings, images: bool = False) -> FitSettings:
 class PosteriorTrainer(Protocol):
     """What a backend offers: optimiser steps on ``-log q(u | x)`` and the log-density."""
 
-    def run(self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray) -> None:
+    def run(
+        self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray, truncation: np.ndarray
+    ) -> None:
         """One step per row of ``indices`` ``[steps, batch]`` (rows of the training set),
-        step ``t`` with step size ``rates[t]``; with ``settings.ema``, after each step the
-        average moves to ``decays[t] * average + (1 - decays[t]) * weights``."""
+        step ``t`` with step size ``rates[t]``, down ``-log q`` whose truncation term (the
+        truncated head's log mass in the box) has the weight ``truncation[t]`` (0: the plain
+        Gaussian's loss); with ``settings.ema``, after each step the average moves to
+        ``decays[t] * average + (1 - decays[t]) * weights``."""
 
     def validation_score(self) -> float:
         """Mean ``log q(u | x)`` over the validation set, with the current parameters (the
@@ -177,6 +217,14 @@ class PosteriorTrainer(Protocol):
 
     def log_prob(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Per-sample ``log q(u | x)`` in nats (float64) under the parameters ``params``."""
+
+
+# The posterior models u = z / l, so each coordinate lies in [-1/2, 1/2]: the truncated head's box.
+SKILL_HALF_WIDTH = 0.5
+# The pointwise branch of the ``both`` encoder: the legacy encoder's channels.
+POINTWISE_CHANNELS = (16, 16)
+# The truncated head's starting log std: that of the uniform distribution on [-1/2, 1/2].
+TRUNCATED_START_LOG_STD = math.log(1.0 / math.sqrt(12.0))
 
 
 @dataclass(frozen=True)
@@ -206,14 +254,34 @@ def initial_params(
     Dense weights (and 1x1 convolutions) are ``[in, out]``, 3x3 kernels ``[3, 3, in, out]``.
     """
     params = {"head": _uniform_layers(rng, (features, *settings.hidden, 2 * skill_dim))}
-    if image_shape is not None:
-        channels = (image_shape[2], *settings.encoder_channels)
+    if settings.head == "truncated":
+        # A truncated Gaussian as wide as the default start (std about 1) is nearly flat over the
+        # box, so its log-density barely moves with the outputs and the fit starts on a plateau
+        # (measured: docs/evaluation.md). It starts instead at the std of the uniform skill.
+        weight, bias = params["head"][-1]
+        bias[skill_dim:] += np.float32(TRUNCATED_START_LOG_STD)
+    if image_shape is not None and settings.encoder == "both":
+        params["encoder"] = _encoder_layers(rng, image_shape[2], POINTWISE_CHANNELS, ())
+        params["keypoints"] = _encoder_layers(
+            rng, image_shape[2], settings.encoder_channels, settings.encoder_kernels
+        )
+    elif image_shape is not None:
         kernels = settings.encoder_kernels if settings.encoder == "keypoints" else ()
-        params["encoder"] = [
-            _uniform_layers(rng, pair, (3, 3) if kernels and kernels[index] == 3 else ())[0]
-            for index, pair in enumerate(zip(channels[:-1], channels[1:]))
-        ]
+        params["encoder"] = _encoder_layers(
+            rng, image_shape[2], settings.encoder_channels, kernels
+        )
     return params
+
+
+def _encoder_layers(
+    rng: np.random.Generator, in_channels: int, channels: tuple[int, ...], kernels: tuple[int, ...]
+) -> Layers:
+    """Convolution layers: 1x1 (``[in, out]``) unless ``kernels`` says 3 (``[3, 3, in, out]``)."""
+    sizes = (in_channels, *channels)
+    return [
+        _uniform_layers(rng, pair, (3, 3) if kernels and kernels[index] == 3 else ())[0]
+        for index, pair in enumerate(zip(sizes[:-1], sizes[1:]))
+    ]
 
 
 def head_features(
@@ -223,6 +291,8 @@ def head_features(
     (``2 x C`` coordinates for ``pointwise``; ``3 x C`` coordinates and peaks for ``keypoints``)."""
     if image_shape is None:
         return x_dim
+    if settings.encoder == "both":
+        return 2 * POINTWISE_CHANNELS[-1] + 3 * settings.encoder_channels[-1]
     per_map = 3 if settings.encoder == "keypoints" else 2
     return per_map * settings.encoder_channels[-1]
 
@@ -249,10 +319,12 @@ def fit(
     trainer = make_trainer(params, train, valid, image_shape, settings)
     rates = learning_rates(settings.max_steps, settings)
     decays = ema_decays(settings.max_steps, settings)
+    truncation = truncation_weights(settings.max_steps, settings)
     best, best_score, best_step, done, stale = trainer.snapshot(), -math.inf, 0, 0, 0
     for chunk in chunks(settings.max_steps, settings.eval_every):
         indices = rng.integers(0, len(train[0]), size=(chunk, settings.batch), dtype=np.int32)
-        trainer.run(indices, rates[done : done + chunk], decays[done : done + chunk])
+        steps = slice(done, done + chunk)
+        trainer.run(indices, rates[steps], decays[steps], truncation[steps])
         done += chunk
         score = trainer.validation_score()
         if score > best_score:
@@ -264,6 +336,16 @@ def fit(
         if should_stop(done, stale, settings):
             break
     return FittedPosterior(trainer, best, best_step, done, float(best_score))
+
+
+def truncation_weights(steps: int, settings: FitSettings = DEFAULT) -> np.ndarray:
+    """Per step, the weight of the truncated head's log mass in the loss: 0 for the first
+    ``gaussian_start`` of the steps (the plain Gaussian's loss), then 1; all 0 for a Gaussian
+    head. A per-step input, so one compiled scan serves both phases."""
+    if settings.head == "gaussian":
+        return np.zeros(steps, dtype=np.float32)
+    first = int(round(settings.gaussian_start * steps))
+    return (np.arange(steps) >= first).astype(np.float32)
 
 
 def should_stop(done: int, stale: int, settings: FitSettings) -> bool:

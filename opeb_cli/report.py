@@ -4,8 +4,9 @@ Each run lives in ``<out>/runs/<env>/<algo>/seed-<N>``. A folder that already ho
 ``run.ckpt`` is gathered as it is (delete it to train it again); otherwise it is trained with the
 environment's preset, ``--algo``, ``--seed``, the report's budget for that algorithm
 (:data:`REPORT_UPDATES`, ``--updates ALGO=N``) and the user's ``--set`` values. A run without an
-``eval.json`` of at least ``--samples`` skills is then scored by the evaluation protocol
-(:mod:`opeb_cli.evaluation`, evaluation seed 0). Run folders from elsewhere join with ``--from``.
+``eval.json`` of at least ``--samples`` skills by the default fit is then scored by the
+evaluation protocol (:mod:`opeb_cli.evaluation`, evaluation seed 0, the default fit). Run folders
+from elsewhere join with ``--from``.
 
 Runs are grouped by environment, algorithm and resolved config with the seed removed: runs of
 one environment and algorithm whose configs differ otherwise (another budget, say) are separate
@@ -139,7 +140,9 @@ def ensure_evaluated(run_dir: Path, samples: int, console: Console) -> dict[str,
     path = run_dir / "eval.json"
     if path.exists():
         found = json.loads(path.read_text("utf-8"))
-        if int(found.get("samples", 0)) >= samples:
+        fit = found.get("fit") if isinstance(found.get("fit"), dict) else {}
+        # only evaluations of the default fit are compared: another fit reads other nats
+        if int(found.get("samples", 0)) >= samples and fit.get("name") == "default":
             return found
     from opeb_cli import evaluation
     from opeb_cli.skillset import Skillset

@@ -34,7 +34,7 @@ def evaluate_seeds(
     as_json: bool,
     dump: Path | None,
     backend: str | None,
-    fit: str = "legacy",
+    fit: str = "default",
 ) -> dict[str, Any]:
     """Evaluate every trained seed of ``run``; print and write the per-seed and overall results."""
     from opeb_cli.app import evaluate

@@ -283,6 +283,7 @@ class RunHooks:
             self.config.logging.quick_eval_samples,
             self.config.seed,
             backend=self.config.backend,
+            fit=self.config.logging.quick_eval_fit,
         )
         return {"quick_nats": result.nats, "quick_stderr": result.stderr}
 

@@ -44,4 +44,8 @@ restart:
 logging:
   log_every: 50
   quick_eval_every: 300
+  # The restart's 4.8 nats were read by the Gaussian `short` fit on 14 seeds; opeb eval's default
+  # (truncated) fit reads higher, most where the object coordinates carry nothing, which is this
+  # stall, so the check keeps the fit it was calibrated on (docs/evaluation.md).
+  quick_eval_fit: short
   checkpoint_every: 250

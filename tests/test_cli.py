@@ -151,8 +151,8 @@ def test_quick_eval_hook_scores_the_skillset_in_the_arrays(
 ) -> None:
     calls = []
 
-    def quick(skillset, samples: int, seed: int, backend: str) -> evaluation.EvalResult:
-        calls.append((skillset.env.name, skillset.theta.shape, samples, seed, backend))
+    def quick(skillset, samples: int, seed: int, backend: str, fit: str) -> evaluation.EvalResult:
+        calls.append((skillset.env.name, skillset.theta.shape, samples, seed, backend, fit))
         return fake_result(samples)
 
     monkeypatch.setattr(evaluation, "quick_evaluate", quick)
@@ -160,7 +160,8 @@ def test_quick_eval_hook_scores_the_skillset_in_the_arrays(
     fake_backend.step = lambda hooks, update: answers.append(hooks.quick_eval(fake_backend.arrays))
     result = runner.invoke(app, [*SMOKE, "--set", "budget.updates=1", "--out", "run"])
     assert result.exit_code == 0, result.output
-    assert calls == [("four-rooms", (250,), SMOKE_CONFIG.logging.quick_eval_samples, 0, "jax")]
+    samples = SMOKE_CONFIG.logging.quick_eval_samples
+    assert calls == [("four-rooms", (250,), samples, 0, "jax", "default")]
     assert answers == [{"quick_nats": 2.5, "quick_stderr": 0.1}]
 
 

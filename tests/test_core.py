@@ -450,3 +450,54 @@ def test_free_nats_charge_only_the_kl_above_the_floor_and_fall_to_zero():
     steps = jnp.asarray([0.0, 4000.0, 8000.0, 20000.0])
     np.testing.assert_allclose(core.free_nats(steps, 2.0, 8000), [2.0, 1.0, 0.0, 0.0])
     assert core.free_nats(steps, 0.0, 8000) == 0.0 and core.free_nats(steps, 2.0, 0) == 2.0
+
+
+def _log_ndtr_of(to_xp):
+    """The namespace's log Phi (SciPy's for NumPy, as the array API has none)."""
+    if to_xp is np.asarray:
+        from scipy.special import log_ndtr
+
+        return log_ndtr
+    return jax.scipy.special.log_ndtr
+
+
+@pytest.mark.parametrize(
+    "mean, log_std", [(0.0, 2.0), (0.3, -3.0), (0.7, -2.0), (-2.0, -1.0), (0.45, -6.0)]
+)
+def test_the_truncated_gaussian_is_a_density_on_the_box_above_the_gaussian(
+    to_xp, mean, log_std
+):
+    x = np.linspace(-0.5, 0.5, 40001, dtype=np.float32)[:, None]
+    mean_, log_std_ = np.full_like(x, mean), np.full_like(x, log_std)
+    log_p = np.asarray(core.truncated_gaussian_log_prob(
+        to_xp(x), to_xp(mean_), to_xp(log_std_), 0.5, _log_ndtr_of(to_xp)
+    ), np.float64)
+    # it integrates to one over [-1/2, 1/2] ...
+    assert np.trapezoid(np.exp(log_p), x[:, 0]) == pytest.approx(1.0, abs=2e-3)
+    # ... and exceeds the untruncated Gaussian by the log of the mass the box lost
+    plain = np.asarray(core.gaussian_log_prob(to_xp(x), to_xp(mean_), to_xp(log_std_)))
+    std = math.exp(log_std)
+    mass = 0.5 * (math.erfc(-(0.5 - mean) / std / math.sqrt(2)) - math.erfc(
+        -(-0.5 - mean) / std / math.sqrt(2)))
+    np.testing.assert_allclose(log_p - plain, -math.log(mass), rtol=1e-4, atol=1e-4)
+
+
+def test_a_wide_truncated_gaussian_is_the_uniform_density_of_the_box():
+    x = jnp.asarray([[-0.4, 0.1], [0.49, -0.49]])
+    log_p = core.truncated_gaussian_log_prob(
+        x, jnp.zeros_like(x), jnp.full_like(x, 2.0), 0.5, jax.scipy.special.log_ndtr
+    )
+    np.testing.assert_allclose(np.asarray(log_p), 0.0, atol=5e-3)  # log 1 on the unit box
+
+
+def test_the_interval_mass_keeps_its_precision_in_both_tails():
+    log_ndtr = jax.scipy.special.log_ndtr
+    low, high = jnp.asarray([8.0, -30.0]), jnp.asarray([9.0, -29.0])
+    got = np.asarray(core.interval_log_mass(low, high, log_ndtr), np.float64)
+    # references in float64 from the mirrored lower tail
+    ref_upper = math.log(0.5 * math.erfc(8.0 / math.sqrt(2)) - 0.5 * math.erfc(9.0 / math.sqrt(2)))
+    ref_lower = float(np.log(np.exp(np.float64(log_ndtr(jnp.float32(-29.0))))
+                             - np.exp(np.float64(log_ndtr(jnp.float32(-30.0))))))
+    np.testing.assert_allclose(got, [ref_upper, ref_lower], rtol=1e-4)
+    grads = jax.grad(lambda m: core.interval_log_mass(8.0 - m, 9.0 - m, log_ndtr))(0.0)
+    assert np.isfinite(grads)

@@ -44,11 +44,18 @@ def test_ideal_skillset_scores_about_six_nats_on_four_rooms() -> None:
 
 
 def test_skills_that_all_do_the_same_thing_score_about_zero() -> None:
-    # The best Gaussian posterior of a uniform skill loses d/2 log(pi e / 6) = 0.35 nats.
     samples = evaluation.collect_samples(HandMadeSkillset(side=3.0, spread=0.0), 5_000, seed=1)
-    result = evaluation.score_samples(samples.z, samples.s_n, samples.l, 2, seed=1, steps=600)
+
+    def nats(fit: str) -> float:
+        return evaluation.score_samples(
+            samples.z, samples.s_n, samples.l, 2, seed=1, steps=600, fit=fit
+        ).nats
+
+    # The best Gaussian posterior of a uniform skill loses d/2 log(pi e / 6) = 0.35 nats ...
     gaussian_gap = -math.log(math.pi * math.e / 6.0)
-    assert result.nats == pytest.approx(gaussian_gap, abs=0.12)
+    assert nats("short") == pytest.approx(gaussian_gap, abs=0.12)
+    # ... the Gaussian truncated to the skill cube (the default) can be the uniform itself.
+    assert nats("default") == pytest.approx(0.0, abs=0.05)
 
 
 def test_same_seed_gives_the_same_nats() -> None:
@@ -126,9 +133,13 @@ class ScriptedTrainer:
     def __init__(self, scores: list[float]) -> None:
         self.scores = list(scores)
         self.steps = 0
+        self.truncation: list[float] = []  # each step's weight of the truncation term
 
-    def run(self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray) -> None:
+    def run(
+        self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray, truncation: np.ndarray
+    ) -> None:
         self.steps += len(indices)
+        self.truncation.extend(truncation.tolist())
 
     def validation_score(self) -> float:
         return self.scores.pop(0)
@@ -159,6 +170,15 @@ def test_the_fit_does_not_stop_before_its_floor_on_steps() -> None:
     assert (fitted.steps, fitted.best_step) == (50, 10)
     never = scripted_fit([5.0] + [1.0] * 5, max_steps=60, min_steps=10, patience=0)
     assert (never.steps, never.best_step) == (60, 10)
+
+
+def test_the_truncated_fit_descends_the_gaussian_loss_for_its_first_steps() -> None:
+    fitted = scripted_fit(
+        [1.0] * 5, max_steps=50, min_steps=50, head="truncated", gaussian_start=0.5
+    )
+    assert fitted.trainer.truncation == [0.0] * 25 + [1.0] * 25
+    plain = scripted_fit([1.0] * 2, max_steps=20, min_steps=20, head="gaussian", gaussian_start=0.7)
+    assert plain.trainer.truncation == [0.0] * 20
 
 
 def test_early_stopping_is_deterministic_for_a_seed_on_both_backends() -> None:
@@ -193,9 +213,20 @@ def test_the_legacy_fit_is_the_old_fixed_8000_steps() -> None:
 def test_the_polyak_fit_scores_a_weight_average_and_is_for_flat_observations() -> None:
     polyak = posterior_fit.get_fit("polyak")
     assert polyak.ema > 0 and (polyak.batch, polyak.max_steps) == (64, 6000)
-    assert posterior_fit.get_fit("default").ema == posterior_fit.get_fit("legacy").ema == 0.0
+    assert posterior_fit.get_fit("short").ema == posterior_fit.get_fit("legacy").ema == 0.0
+    assert posterior_fit.get_fit("polyak").head == "gaussian"
     with pytest.raises(posterior_fit.UnknownFitError, match="image observations"):
         posterior_fit.get_fit("polyak", images=True)
+
+
+def test_the_default_fit_is_polyak_truncated_to_the_skill_cube() -> None:
+    default, polyak = posterior_fit.get_fit("default"), posterior_fit.get_fit("polyak")
+    assert default.replace(
+        head="gaussian", gaussian_start=0.0, max_steps=6000, min_steps=4500, name="polyak"
+    ) == polyak
+    images = posterior_fit.get_fit("default", images=True)
+    assert (images.head, images.encoder) == ("truncated", "both")
+    assert posterior_fit.get_fit("legacy", images=True).head == "gaussian"
 
 
 def test_rollouts_go_in_chunks_and_report_progress(monkeypatch) -> None:

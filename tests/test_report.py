@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -71,7 +72,8 @@ def fake_run(
     # each run its own parameters (the same for the same seed, skills and nats)
     theta = np.random.default_rng([seed, skills, round(abs(nats) * 1000)]).normal(size=3)
     save_checkpoint(folder / "run.ckpt", Checkpoint(meta, {"policy.theta": theta}))
-    (folder / "eval.json").write_text(json.dumps({"nats": nats, "stderr": 0.02, "samples": 500}))
+    evaluated = {"nats": nats, "stderr": 0.02, "samples": 500, "fit": {"name": "default"}}
+    (folder / "eval.json").write_text(json.dumps(evaluated))
     lines = [{"updates": 2, "skills_executed": skills // 2, "quick_nats": nats / 2},
              {"updates": 4, "skills_executed": skills}]  # fmt: skip
     (folder / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in lines))
@@ -189,3 +191,31 @@ def test_seeds_of_one_recipe_group_together_across_description_and_unread_sectio
     paper = Config.model_validate({"estimator": "paper"}).model_dump(mode="json")
     paper_noisier = {**paper, "paper": {**paper["paper"], "noise": 0.5}}
     assert report.config_id(paper_noisier) != report.config_id(paper)
+
+
+def test_an_evaluation_by_another_fit_is_scored_again_by_the_default(
+    tmp_path, monkeypatch
+) -> None:
+    from rich.console import Console
+
+    from opeb_cli import evaluation
+
+    fake_run(tmp_path / "run", "opeb", 0, 5.0, 100)
+    legacy = {"nats": 4.0, "stderr": 0.02, "samples": 50_000, "fit": {"name": "legacy"}}
+    (tmp_path / "run" / "eval.json").write_text(json.dumps(legacy))
+    calls = []
+
+    class Scored:
+        def summary(self) -> dict:
+            return {"nats": 6.0, "stderr": 0.01, "samples": 50_000, "fit": {"name": "default"}}
+
+    skillset = SimpleNamespace(env=SimpleNamespace(name="four-rooms"))
+    monkeypatch.setattr("opeb_cli.skillset.Skillset.from_checkpoint", lambda ckpt: skillset)
+    monkeypatch.setattr(
+        evaluation, "evaluate_skillset", lambda *args, **kw: calls.append(args) or Scored()
+    )
+    found = report.ensure_evaluated(tmp_path / "run", 50_000, Console(quiet=True))
+    assert len(calls) == 1 and found["nats"] == 6.0 and found["fit"]["name"] == "default"
+    # the default's own evaluation is then used as it is
+    assert report.ensure_evaluated(tmp_path / "run", 50_000, Console(quiet=True))["nats"] == 6.0
+    assert len(calls) == 1

@@ -23,7 +23,7 @@ def test_torch_and_jax_fits_agree_within_the_standard_error() -> None:
     samples = evaluation.collect_samples(HandMadeSkillset(side=1.0, spread=0.05), 5_000, seed=0)
     results = {
         backend: evaluation.score_samples(
-            samples.z, samples.s_n, samples.l, 2, seed=0, steps=1000, backend=backend
+            samples.z, samples.s_n, samples.l, 2, seed=0, steps=3000, backend=backend
         )
         for backend in ("jax", "torch")
     }
@@ -33,16 +33,17 @@ def test_torch_and_jax_fits_agree_within_the_standard_error() -> None:
     np.testing.assert_array_equal(torch_result.test_index, jax_result.test_index)
 
 
-KEYPOINTS = posterior_fit.DEFAULT_IMAGES.replace(
+KEYPOINTS = posterior_fit.SHORT_IMAGES.replace(
     encoder="keypoints", encoder_channels=(16, 16, 16), encoder_kernels=(3, 1, 1)
 )
 
 
-SILU = posterior_fit.DEFAULT.replace(activation="silu", ema=0.9)
+SILU = posterior_fit.SHORT.replace(activation="silu", ema=0.9)
 
 
 @pytest.mark.parametrize(
-    "fit", ["default", "legacy", KEYPOINTS, SILU], ids=["default", "legacy", "kp", "silu"]
+    "fit", ["default", "legacy", "short", KEYPOINTS, SILU],
+    ids=["default", "legacy", "short", "kp", "silu"],
 )
 @pytest.mark.parametrize("image_shape", [None, (13, 13, 3)])
 def test_both_backends_take_the_same_steps(image_shape, fit) -> None:
@@ -62,8 +63,13 @@ def test_both_backends_take_the_same_steps(image_shape, fit) -> None:
     ]
     jax_result, torch_result = results
     assert torch_result.best_step == jax_result.best_step
-    # Adam divides by the root of tiny second moments, so rounding grows to ~0.1% in 30 steps.
-    np.testing.assert_allclose(torch_result.test_log_q, jax_result.test_log_q, rtol=5e-3, atol=5e-3)
+    # Adam divides by the root of tiny second moments, so rounding grows to ~0.1% in 30 steps;
+    # on random images, after the image default's switch from the Gaussian's loss to the
+    # truncated one at step 15, to ~1% (measured: 2e-6 apart at step 16, 6e-4 at 20, 1e-2 at 30).
+    tolerance = 2e-2 if image_shape is not None and fit == "default" else 5e-3
+    np.testing.assert_allclose(
+        torch_result.test_log_q, jax_result.test_log_q, rtol=tolerance, atol=tolerance
+    )
 
 
 @pytest.mark.parametrize("fit", ["default", "legacy"])
@@ -141,7 +147,7 @@ def test_the_weight_average_is_what_is_validated_kept_and_scored(backend: str) -
     z = rng.uniform(-0.5, 0.5, (300, 2)).astype(np.float32)
     data = ((0.3 * z + 0.01 * rng.normal(size=(300, 2))).astype(np.float32), z)
     steps = 12
-    averaged = posterior_fit.DEFAULT.replace(ema=0.5, max_steps=steps, learning_rate=0.02)
+    averaged = posterior_fit.SHORT.replace(ema=0.5, max_steps=steps, learning_rate=0.02)
     params = posterior_fit.initial_params(rng, 2, 2, None, averaged)
     indices = rng.integers(0, 300, (steps, 64), dtype=np.int32)
     rates = posterior_fit.learning_rates(steps, averaged)
@@ -151,11 +157,12 @@ def test_the_weight_average_is_what_is_validated_kept_and_scored(backend: str) -
     plain = _trainer(backend, averaged.replace(ema=0.0), data, params)
     expected = _numpy(params)
     for t in range(steps):
-        plain.run(indices[t : t + 1], rates[t : t + 1], np.zeros(1, np.float32))
+        no_truncation = np.zeros(1, np.float32)
+        plain.run(indices[t : t + 1], rates[t : t + 1], np.zeros(1, np.float32), no_truncation)
         weights = _numpy(plain.snapshot())
         expected = [decays[t] * a + (1 - decays[t]) * w for a, w in zip(expected, weights)]
     trainer = _trainer(backend, averaged, data, params)
-    trainer.run(indices, rates, decays)
+    trainer.run(indices, rates, decays, np.zeros(steps, np.float32))
     kept = trainer.snapshot()
     for ours, theirs in zip(_numpy(kept), expected):
         np.testing.assert_allclose(ours, theirs, rtol=1e-4, atol=1e-6)

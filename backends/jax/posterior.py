@@ -50,7 +50,8 @@ class JaxPosteriorTrainer:
 
         self._ema = settings.ema > 0.0
         self._tools = _fit_tools(
-            image_shape, settings.encoder, settings.weight_decay, self._ema, settings.activation
+            image_shape, settings.encoder, settings.weight_decay, self._ema, settings.activation,
+            settings.head,
         )
         self._params = {
             name: [(jnp.asarray(w), jnp.asarray(b)) for w, b in layers]
@@ -62,9 +63,12 @@ class JaxPosteriorTrainer:
         self._train = (jnp.asarray(train[0]), jnp.asarray(train[1]))
         self._valid = (jnp.asarray(valid[0]), jnp.asarray(valid[1]))
 
-    def run(self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray) -> None:
+    def run(
+        self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray, truncation: np.ndarray
+    ) -> None:
         self._params, self._opt_state, self._average = self._tools.run(
-            self._params, self._opt_state, self._average, *self._train, indices, rates, decays
+            self._params, self._opt_state, self._average, *self._train, indices, rates, decays,
+            truncation,
         )
 
     def validation_score(self) -> float:
@@ -88,11 +92,27 @@ def _log_prob(
     image_shape: tuple[int, int, int] | None,
     encoder: str,
     activation: str = "relu",
+    head: str = "gaussian",
+    truncation: Any = 1.0,
 ) -> Any:
-    """Per-sample ``log q(u | x)`` of the posterior network."""
+    """Per-sample ``log q(u | x)`` of the posterior network; with the truncated head, the box's
+    log mass enters with the weight ``truncation`` (1: the truncated density, 0: the Gaussian's,
+    as the first steps of a fit descend)."""
     import jax
+    from jax.scipy.special import log_ndtr
 
-    if image_shape is not None and encoder == "keypoints":
+    if image_shape is not None and encoder == "both":
+        import jax.numpy as jnp
+
+        x = jnp.concatenate([
+            core.pixel_encoder_apply(
+                params["encoder"], x, image_shape, detach=jax.lax.stop_gradient
+            ),
+            core.keypoint_encoder_apply(
+                params["keypoints"], x, image_shape, detach=jax.lax.stop_gradient
+            ),
+        ], axis=-1)
+    elif image_shape is not None and encoder == "keypoints":
         x = core.keypoint_encoder_apply(
             params["encoder"], x, image_shape, detach=jax.lax.stop_gradient
         )
@@ -101,12 +121,17 @@ def _log_prob(
             params["encoder"], x, image_shape, detach=jax.lax.stop_gradient
         )
     mean, log_std = core.gaussian_head(core.mlp_apply(params["head"], x, activation))
-    return core.gaussian_log_prob(u, mean, log_std)
+    log_q = core.gaussian_log_prob(u, mean, log_std)
+    if head == "truncated":
+        return log_q - truncation * core.box_log_mass(
+            mean, log_std, posterior_fit.SKILL_HALF_WIDTH, log_ndtr
+        )
+    return log_q
 
 
 class _FitTools:
     """The optimiser and the jitted functions of one image shape, encoder, weight decay, moving
-    average (or none) and activation, built once."""
+    average (or none), activation and head, built once."""
 
     def __init__(
         self,
@@ -115,6 +140,7 @@ class _FitTools:
         weight_decay: float,
         ema: bool,
         activation: str = "relu",
+        head: str = "gaussian",
     ) -> None:
         import jax
         import jax.numpy as jnp
@@ -123,13 +149,14 @@ class _FitTools:
         # Adam's direction; the step size of each step comes with its minibatch.
         self.optimizer = optax.scale_by_adam()
 
-        def loss(params: Any, x: Any, u: Any) -> Any:
-            return -jnp.mean(_log_prob(params, x, u, image_shape, encoder, activation))
+        def loss(params: Any, x: Any, u: Any, truncation: Any) -> Any:
+            log_q = _log_prob(params, x, u, image_shape, encoder, activation, head, truncation)
+            return -jnp.mean(log_q)
 
         def step(carry: Any, draw: Any, x: Any, u: Any) -> tuple[Any, None]:
             params, opt_state, average = carry
-            index, rate, decay = draw
-            grads = jax.grad(loss)(params, x[index], u[index])
+            index, rate, decay, truncation = draw
+            grads = jax.grad(loss)(params, x[index], u[index], truncation)
             direction, opt_state = self.optimizer.update(grads, opt_state, params)
             # decoupled weight decay (AdamW), on biases too, as torch.optim.AdamW does
             params = jax.tree_util.tree_map(
@@ -144,15 +171,16 @@ class _FitTools:
         @jax.jit
         def run(
             params: Any, opt_state: Any, average: Any, x: Any, u: Any, indices: Any,
-            rates: Any, decays: Any,
+            rates: Any, decays: Any, truncation: Any,
         ) -> Any:
             body = functools.partial(step, x=x, u=u)
-            carry, _ = jax.lax.scan(body, (params, opt_state, average), (indices, rates, decays))
+            draws = (indices, rates, decays, truncation)
+            carry, _ = jax.lax.scan(body, (params, opt_state, average), draws)
             return carry
 
         self.run = run
         def log_prob(params: Any, x: Any, u: Any) -> Any:
-            return _log_prob(params, x, u, image_shape, encoder, activation)
+            return _log_prob(params, x, u, image_shape, encoder, activation, head)
 
         self.log_prob = jax.jit(log_prob)
         self.mean_log_prob = jax.jit(lambda params, x, u: jnp.mean(log_prob(params, x, u)))
@@ -165,5 +193,6 @@ def _fit_tools(
     weight_decay: float,
     ema: bool,
     activation: str = "relu",
+    head: str = "gaussian",
 ) -> _FitTools:
-    return _FitTools(image_shape, encoder, weight_decay, ema, activation)
+    return _FitTools(image_shape, encoder, weight_decay, ema, activation, head)

@@ -53,6 +53,7 @@ class TorchPosteriorTrainer:
         self._image_shape = image_shape
         self._encoder = settings.encoder
         self._activation = settings.activation
+        self._head = settings.head
         self._params = {
             name: [(_tensor(w).requires_grad_(True), _tensor(b).requires_grad_(True))
                    for w, b in layers]
@@ -73,16 +74,18 @@ class TorchPosteriorTrainer:
         self._train = (_tensor(train[0]), _tensor(train[1]))
         self._valid = (_tensor(valid[0]), _tensor(valid[1]))
 
-    def run(self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray) -> None:
+    def run(
+        self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray, truncation: np.ndarray
+    ) -> None:
         x, u = self._train
         group = self._optimizer.param_groups[0]
-        for index, rate, decay in zip(
+        for index, rate, decay, weight in zip(
             torch.from_numpy(np.ascontiguousarray(indices, dtype=np.int64)), rates.tolist(),
-            decays.astype(np.float32).tolist(),
+            decays.astype(np.float32).tolist(), truncation.astype(np.float32).tolist(),
         ):
             group["lr"] = rate
             log_q = _log_prob(self._params, x[index], u[index], self._image_shape, self._encoder,
-                              self._activation)
+                              self._activation, self._head, weight)
             loss = -torch.mean(log_q)
             self._optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -94,7 +97,7 @@ class TorchPosteriorTrainer:
     def validation_score(self) -> float:
         with torch.no_grad():
             log_q = _log_prob(self._current(), *self._valid, self._image_shape, self._encoder,
-                              self._activation)
+                              self._activation, self._head)
             return float(torch.mean(log_q))
 
     def snapshot(self) -> dict[str, Layers]:
@@ -118,7 +121,7 @@ class TorchPosteriorTrainer:
     def log_prob(self, params: dict[str, Layers], x: np.ndarray, u: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             log_q = _log_prob(params, _tensor(x), _tensor(u), self._image_shape, self._encoder,
-                              self._activation)
+                              self._activation, self._head)
         return log_q.numpy().astype(np.float64)
 
 
@@ -129,16 +132,32 @@ def _log_prob(
     image_shape: tuple[int, int, int] | None,
     encoder: str,
     activation: str = "relu",
+    head: str = "gaussian",
+    truncation: float = 1.0,
 ) -> torch.Tensor:
-    """Per-sample ``log q(u | x)`` of the posterior network."""
-    if image_shape is not None and encoder == "keypoints":
+    """Per-sample ``log q(u | x)`` of the posterior network; with the truncated head, the box's
+    log mass enters with the weight ``truncation`` (0: the Gaussian's, as the first steps
+    descend)."""
+    if image_shape is not None and encoder == "both":
+        x = torch.cat([
+            core.pixel_encoder_apply(params["encoder"], x, image_shape,
+                                     detach=torch.Tensor.detach),
+            core.keypoint_encoder_apply(params["keypoints"], x, image_shape,
+                                        detach=torch.Tensor.detach),
+        ], dim=-1)
+    elif image_shape is not None and encoder == "keypoints":
         x = core.keypoint_encoder_apply(
             params["encoder"], x, image_shape, detach=torch.Tensor.detach
         )
     elif image_shape is not None:
         x = core.pixel_encoder_apply(params["encoder"], x, image_shape, detach=torch.Tensor.detach)
     mean, log_std = core.gaussian_head(_mlp(params["head"], x, activation))
-    return core.gaussian_log_prob(u, mean, log_std)
+    log_q = core.gaussian_log_prob(u, mean, log_std)
+    if head == "truncated":
+        return log_q - truncation * core.box_log_mass(
+            mean, log_std, posterior_fit.SKILL_HALF_WIDTH, torch.special.log_ndtr
+        )
+    return log_q
 
 
 def _mlp(layers: Layers, x: torch.Tensor, activation: str = "relu") -> torch.Tensor:
