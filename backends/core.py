@@ -45,6 +45,7 @@ def truncated_gaussian_log_prob(
     log_std: Array,
     half_width: float,
     log_ndtr: Callable[[Array], Array],
+    truncation: Array | float = 1.0,
 ) -> Array:
     """Log-density of a diagonal Gaussian truncated to ``[-half_width, half_width]`` per axis
     (renormalised there), summed over the last axis; ``x`` lies in the box.
@@ -53,9 +54,27 @@ def truncated_gaussian_log_prob(
     (:func:`box_log_mass`), so for the same ``mean`` and ``log_std`` it is never lower, and a
     wide one tends to the uniform density of the box. ``log_ndtr`` is the namespace's
     ``log Phi`` (``jax.scipy.special.log_ndtr``, ``torch.special.log_ndtr``), which the array API
-    does not offer.
+    does not offer. ``truncation`` weighs the mass term: 1 is the truncated density, 0 the plain
+    Gaussian's (what a posterior fit's first steps descend).
     """
-    return gaussian_log_prob(x, mean, log_std) - box_log_mass(mean, log_std, half_width, log_ndtr)
+    mass = box_log_mass(mean, log_std, half_width, log_ndtr)
+    return gaussian_log_prob(x, mean, log_std) - truncation * mass
+
+
+def posterior_log_prob(
+    u: Array,
+    mean: Array,
+    log_std: Array,
+    head: str,
+    half_width: float,
+    log_ndtr: Callable[[Array], Array],
+    truncation: Array | float = 1.0,
+) -> Array:
+    """The evaluation posterior's log-density of ``u`` by its family ``head``: ``gaussian``, or
+    ``truncated`` to the box (:func:`truncated_gaussian_log_prob`, with its ``truncation``)."""
+    if head == "truncated":
+        return truncated_gaussian_log_prob(u, mean, log_std, half_width, log_ndtr, truncation)
+    return gaussian_log_prob(u, mean, log_std)
 
 
 def box_log_mass(
@@ -260,6 +279,29 @@ def pixel_encoder_apply(
     for weight, bias in params:
         h = _activate(xp, h @ weight + bias, activation)
     return spatial_soft_argmax(h, rows, cols, detach)
+
+
+def posterior_features(
+    params: dict[str, MLPParams],
+    x: Array,
+    image_shape: Sequence[int] | None,
+    encoder: str,
+    detach: Callable[[Array], Array] = _identity,
+) -> Array:
+    """The evaluation posterior's input: flat observations as they are; images through its
+    encoder, ``pointwise`` (:func:`pixel_encoder_apply` of ``params["encoder"]``), ``keypoints``
+    (:func:`keypoint_encoder_apply` of ``params["encoder"]``) or ``both`` side by side (the
+    pointwise ``params["encoder"]``, then the keypoints of ``params["keypoints"]``)."""
+    if image_shape is None:
+        return x
+    if encoder == "both":
+        xp = array_namespace(x)
+        pointwise = pixel_encoder_apply(params["encoder"], x, image_shape, detach=detach)
+        keypoints = keypoint_encoder_apply(params["keypoints"], x, image_shape, detach)
+        return xp.concat([pointwise, keypoints], axis=-1)
+    if encoder == "keypoints":
+        return keypoint_encoder_apply(params["encoder"], x, image_shape, detach)
+    return pixel_encoder_apply(params["encoder"], x, image_shape, detach=detach)
 
 
 def keypoint_features(

@@ -258,8 +258,8 @@ def initial_params(
         # A truncated Gaussian as wide as the default start (std about 1) is nearly flat over the
         # box, so its log-density barely moves with the outputs and the fit starts on a plateau
         # (measured: docs/evaluation.md). It starts instead at the std of the uniform skill.
-        weight, bias = params["head"][-1]
-        bias[skill_dim:] += np.float32(TRUNCATED_START_LOG_STD)
+        log_std_bias = params["head"][-1][1][skill_dim:]
+        log_std_bias += np.float32(TRUNCATED_START_LOG_STD)
     if image_shape is not None and settings.encoder == "both":
         params["encoder"] = _encoder_layers(rng, image_shape[2], POINTWISE_CHANNELS, ())
         params["keypoints"] = _encoder_layers(

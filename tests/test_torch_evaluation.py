@@ -156,9 +156,9 @@ def test_the_weight_average_is_what_is_validated_kept_and_scored(backend: str) -
     # the plain weights, one step at a time, and their average by hand
     plain = _trainer(backend, averaged.replace(ema=0.0), data, params)
     expected = _numpy(params)
+    zero = np.zeros(1, np.float32)  # no average, no truncation term
     for t in range(steps):
-        no_truncation = np.zeros(1, np.float32)
-        plain.run(indices[t : t + 1], rates[t : t + 1], np.zeros(1, np.float32), no_truncation)
+        plain.run(indices[t : t + 1], rates[t : t + 1], zero, zero)
         weights = _numpy(plain.snapshot())
         expected = [decays[t] * a + (1 - decays[t]) * w for a, w in zip(expected, weights)]
     trainer = _trainer(backend, averaged, data, params)

@@ -101,32 +101,11 @@ def _log_prob(
     import jax
     from jax.scipy.special import log_ndtr
 
-    if image_shape is not None and encoder == "both":
-        import jax.numpy as jnp
-
-        x = jnp.concatenate([
-            core.pixel_encoder_apply(
-                params["encoder"], x, image_shape, detach=jax.lax.stop_gradient
-            ),
-            core.keypoint_encoder_apply(
-                params["keypoints"], x, image_shape, detach=jax.lax.stop_gradient
-            ),
-        ], axis=-1)
-    elif image_shape is not None and encoder == "keypoints":
-        x = core.keypoint_encoder_apply(
-            params["encoder"], x, image_shape, detach=jax.lax.stop_gradient
-        )
-    elif image_shape is not None:
-        x = core.pixel_encoder_apply(
-            params["encoder"], x, image_shape, detach=jax.lax.stop_gradient
-        )
+    x = core.posterior_features(params, x, image_shape, encoder, detach=jax.lax.stop_gradient)
     mean, log_std = core.gaussian_head(core.mlp_apply(params["head"], x, activation))
-    log_q = core.gaussian_log_prob(u, mean, log_std)
-    if head == "truncated":
-        return log_q - truncation * core.box_log_mass(
-            mean, log_std, posterior_fit.SKILL_HALF_WIDTH, log_ndtr
-        )
-    return log_q
+    return core.posterior_log_prob(
+        u, mean, log_std, head, posterior_fit.SKILL_HALF_WIDTH, log_ndtr, truncation
+    )
 
 
 class _FitTools:

@@ -138,26 +138,12 @@ def _log_prob(
     """Per-sample ``log q(u | x)`` of the posterior network; with the truncated head, the box's
     log mass enters with the weight ``truncation`` (0: the Gaussian's, as the first steps
     descend)."""
-    if image_shape is not None and encoder == "both":
-        x = torch.cat([
-            core.pixel_encoder_apply(params["encoder"], x, image_shape,
-                                     detach=torch.Tensor.detach),
-            core.keypoint_encoder_apply(params["keypoints"], x, image_shape,
-                                        detach=torch.Tensor.detach),
-        ], dim=-1)
-    elif image_shape is not None and encoder == "keypoints":
-        x = core.keypoint_encoder_apply(
-            params["encoder"], x, image_shape, detach=torch.Tensor.detach
-        )
-    elif image_shape is not None:
-        x = core.pixel_encoder_apply(params["encoder"], x, image_shape, detach=torch.Tensor.detach)
+    x = core.posterior_features(params, x, image_shape, encoder, detach=torch.Tensor.detach)
     mean, log_std = core.gaussian_head(_mlp(params["head"], x, activation))
-    log_q = core.gaussian_log_prob(u, mean, log_std)
-    if head == "truncated":
-        return log_q - truncation * core.box_log_mass(
-            mean, log_std, posterior_fit.SKILL_HALF_WIDTH, torch.special.log_ndtr
-        )
-    return log_q
+    return core.posterior_log_prob(
+        u, mean, log_std, head, posterior_fit.SKILL_HALF_WIDTH, torch.special.log_ndtr,
+        truncation,
+    )
 
 
 def _mlp(layers: Layers, x: torch.Tensor, activation: str = "relu") -> torch.Tensor:
