@@ -2,12 +2,11 @@
 # from the newest phase, a finite-resolution latent channel). The abstraction reads the 13x13 RGB
 # image through a pointwise convolutional encoder with a spatial soft-argmax; the policy reads the
 # skill only (one start state). Quick checks are sparse: each fits an image posterior.
-description: RGB QR code navigation, pathwise gradient of the reward, under 20 minutes on 2 CPU cores.
+description: RGB QR code navigation, pathwise gradient of the reward, 2,000 updates.
 env: qr-nav
 estimator: pathwise
 budget:
   updates: 2000
-  seconds: 1140
 interaction:
   skills_per_phase: 256
   replay_capacity: 4096

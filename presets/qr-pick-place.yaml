@@ -9,12 +9,11 @@
 # coarser than in the other presets (latent_min_log_std -3 against -4): with the larger start its
 # replay KL and log q had grown to 5-6 and 10 nats; at -3, seeds 0 and 1 gave 6.73 and 4.35
 # against 6.25 and 3.79 (README).
-description: RGB QR code pick-and-place, pathwise gradient of the reward, under 20 minutes on 2 CPU cores.
+description: RGB QR code pick-and-place, pathwise gradient of the reward, 2,000 updates.
 env: qr-pick-place
 estimator: pathwise
 budget:
   updates: 2000
-  seconds: 1140
 interaction:
   skills_per_phase: 256
   replay_capacity: 4096
