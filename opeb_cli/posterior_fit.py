@@ -156,9 +156,10 @@ DEFAULT = POLYAK.replace(
 )
 # The default, images: the truncated head as for flat observations, reading each image through
 # the pointwise encoder and a keypoint one (a 3x3 convolution, two 1x1; each last map's soft-argmax
-# position and peak) side by side: either alone read lower on one of the two image tasks. 2,500
-# steps of 128 at 4e-3 keep it within a quarter of the legacy fit's time; it is not converged
-# (docs/evaluation.md): `long`, twice the steps, reads up to 0.6 nats more in twice the time.
+# position and peak) side by side: either alone read lower on one of the two image tasks. 3,000
+# steps of 128 at 4e-3, validated every 250 (a check of 5,000 images costs about 17 steps), keep it
+# within a quarter of the legacy fit's time. It is not converged (docs/evaluation.md): every
+# doubling of the steps still reads 0.1 to 0.8 nats more.
 DEFAULT_IMAGES = SHORT_IMAGES.replace(
     name="default",
     head="truncated",
@@ -166,10 +167,12 @@ DEFAULT_IMAGES = SHORT_IMAGES.replace(
     encoder="both",
     encoder_channels=(16, 16, 16),
     encoder_kernels=(3, 1, 1),
-    max_steps=2500,
-    min_steps=1900,
+    max_steps=3000,
+    min_steps=2300,
+    eval_every=250,
 )
-LONG_IMAGES = DEFAULT_IMAGES.replace(name="long", max_steps=5000, min_steps=3800)
+# the image default as it was before it took 3,000 steps, with twice its 2,500 steps
+LONG_IMAGES = DEFAULT_IMAGES.replace(name="long", max_steps=5000, min_steps=3800, eval_every=100)
 FITS = {"default": DEFAULT, "legacy": LEGACY, "polyak": POLYAK, "short": SHORT}
 IMAGE_FITS = {
     "default": DEFAULT_IMAGES, "legacy": LEGACY, "long": LONG_IMAGES, "short": SHORT_IMAGES
