@@ -37,21 +37,7 @@ from opeb_cli.skillset import Skillset  # noqa: E402
 
 def parse_fit(text: str, images: bool) -> posterior_fit.FitSettings:
     """``name`` or ``name:key=value,...`` to fit settings (for image observations or not)."""
-    name, _, overrides = text.partition(":")
-    settings = posterior_fit.get_fit(name, images)
-    changes: dict[str, Any] = {}
-    for item in filter(None, overrides.split(",")):
-        key, _, value = item.partition("=")
-        current = getattr(settings, key)
-        if isinstance(current, tuple):
-            changes[key] = tuple(int(part) for part in value.split("/"))
-        elif isinstance(current, str):
-            changes[key] = value
-        elif isinstance(current, int):
-            changes[key] = int(value)
-        else:
-            changes[key] = float(value)
-    return settings.replace(**changes, name=text) if changes else settings
+    return posterior_fit.get_fit(text, images)
 
 
 def bench_checkpoint(

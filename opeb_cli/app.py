@@ -320,8 +320,9 @@ def evaluate(
         typer.Option(
             help="The posterior fit: default (a Gaussian truncated to the skill cube; "
             "docs/evaluation.md), legacy (the 8,000-step Gaussian fit of the numbers before it: "
-            "about 4-13x slower, reads lower), short (the former fast default) or, for flat "
-            "observations, polyak (the default's Gaussian)."
+            "about 4-5x slower, reads lower), short (the former fast default), polyak (flat "
+            "observations: the default's Gaussian), long (images: 5,000 steps); NAME:key=value,... "
+            "changes settings of one, e.g. default:max_steps=10000,min_steps=7600."
         ),
     ] = "default",
     trust_env: TrustEnv = False,

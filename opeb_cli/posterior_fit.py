@@ -185,17 +185,69 @@ class UnknownFitError(ValueError):
 
 def get_fit(fit: str | FitSettings, images: bool = False) -> FitSettings:
     """The settings named ``fit`` for flat (or, with ``images``, image) observations, or ``fit``
-    itself when it already is settings."""
+    itself when it already is settings.
+
+    ``NAME:key=value,...`` changes settings of the named fit (``default:max_steps=10000``;
+    tuples as ``256/256/256``); the result carries the whole text as its name, so ``eval.json``
+    says what ran. An unknown name or key, or a value of the wrong kind, is an
+    :class:`UnknownFitError`.
+    """
     if isinstance(fit, FitSettings):
         return fit
+    name, _, overrides = fit.partition(":")
     fits = IMAGE_FITS if images else FITS
     try:
-        return fits[fit]
+        settings = fits[name]
     except KeyError:
         kind = "image observations" if images else "flat observations"
         raise UnknownFitError(
-            f"unknown fit {fit!r} for {kind}; choose one of: {', '.join(fits)}"
+            f"unknown fit {name!r} for {kind}; choose one of: {', '.join(fits)}"
         ) from None
+    changes = dict(_override(settings, item) for item in overrides.split(",") if item)
+    if not changes:
+        return settings
+    settings = settings.replace(**changes, name=fit)
+    kernels = settings.encoder_kernels if settings.encoder != "pointwise" else ()
+    if kernels and (len(kernels) != len(settings.encoder_channels) or set(kernels) - {1, 3}):
+        raise UnknownFitError(
+            f"fit {fit!r}: encoder_kernels must be 1 or 3, one per layer of encoder_channels"
+        )
+    return settings
+
+
+_CHOICES = {
+    "encoder": ("pointwise", "keypoints", "both"),
+    "activation": ("relu", "silu"),
+    "head": ("gaussian", "truncated"),
+}
+
+
+def _override(settings: FitSettings, item: str) -> tuple[str, Any]:
+    """One ``key=value`` of a fit's text, checked against the setting it replaces."""
+    key, _, text = item.partition("=")
+    fields = [field.name for field in dataclasses.fields(FitSettings) if field.name != "name"]
+    if key not in fields:
+        raise UnknownFitError(f"unknown fit setting {key!r}; choose from: {', '.join(fields)}")
+    current = getattr(settings, key)
+    try:
+        if isinstance(current, tuple):
+            value: Any = tuple(int(part) for part in text.split("/"))
+            ok = all(part > 0 for part in value)
+        elif isinstance(current, str):
+            value, ok = text, text in _CHOICES.get(key, (text,))
+        elif isinstance(current, int):
+            value = int(text)
+            ok = value >= (0 if key in ("patience", "warmup") else 1)
+        else:
+            value = float(text)
+            # fractions of a schedule or a moving average's decay: at most 1 (the decay below 1)
+            top = {"gaussian_start": 1.0, "final_fraction": 1.0, "ema": 0.999999}.get(key, math.inf)
+            ok = math.isfinite(value) and 0.0 <= value <= top
+    except ValueError:
+        ok = False
+    if not ok:
+        raise UnknownFitError(f"bad value {text!r} for fit setting {key!r}")
+    return key, value
 
 
 class PosteriorTrainer(Protocol):

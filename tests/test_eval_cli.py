@@ -150,6 +150,26 @@ def test_eval_writes_the_fit_and_its_kept_step_and_a_line_per_phase(
     assert f"kept step {report['best_step']:,}" in lines[1]
 
 
+def test_a_fit_text_runs_its_settings_and_eval_json_names_them(runner, make_checkpoint) -> None:
+    path = make_checkpoint()
+    text = "default:max_steps=60,min_steps=40,eval_every=20"
+    result = runner.invoke(
+        app, ["eval", str(path), "--samples", "300", "--json", "--backend", "jax", "--fit", text]
+    )
+    assert result.exit_code == 0, result.output
+    written = json.loads((path.parent / "eval.json").read_text())
+    assert (written["fit"]["name"], written["fit"]["max_steps"]) == (text, 60)
+    assert 60 >= written["fit_steps"] >= written["best_step"] > 0
+
+
+def test_a_bad_fit_setting_is_one_line_before_any_rollout(
+    runner, make_checkpoint, no_rollouts
+) -> None:
+    result = runner.invoke(app, ["eval", str(make_checkpoint()), "--fit", "default:max_step=9"])
+    assert_one_line_error(result, "unknown fit setting 'max_step'", "max_steps")
+    assert no_rollouts == []
+
+
 def test_unknown_fit_is_one_line(runner, make_checkpoint, no_rollouts) -> None:
     result = runner.invoke(app, ["eval", str(make_checkpoint()), "--fit", "fastest"])
     assert_one_line_error(result, "unknown fit 'fastest'", "legacy")

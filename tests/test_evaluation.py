@@ -229,6 +229,39 @@ def test_the_default_fit_is_polyak_truncated_to_the_skill_cube() -> None:
     assert posterior_fit.get_fit("legacy", images=True).head == "gaussian"
 
 
+def test_a_fit_text_changes_settings_of_a_named_fit_and_names_itself() -> None:
+    text = "default:max_steps=10000,min_steps=7600,hidden=128/128"
+    longer = posterior_fit.get_fit(text, images=True)
+    assert (longer.name, longer.max_steps, longer.min_steps, longer.hidden) == (
+        text, 10000, 7600, (128, 128)
+    )
+    # everything not named is the named fit's
+    assert longer.replace(
+        max_steps=3000, min_steps=2300, hidden=(256, 256, 256), name="default"
+    ) == posterior_fit.get_fit("default", images=True)
+    assert posterior_fit.get_fit("legacy:", images=False) == posterior_fit.get_fit("legacy")
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("default:max_step=10", "unknown fit setting 'max_step'"),
+        ("default:max_steps=0", "bad value '0'"),
+        ("default:max_steps=ten", "bad value 'ten'"),
+        ("default:head=cauchy", "bad value 'cauchy'"),
+        ("default:learning_rate=nan", "bad value 'nan'"),
+        ("default:gaussian_start=1.5", "bad value '1.5'"),
+        ("default:hidden=256/0", "bad value '256/0'"),
+        ("default:encoder_kernels=3/5/1", "encoder_kernels must be 1 or 3"),
+        ("default:encoder_channels=16/16", "one per layer"),
+        ("fastest:max_steps=10", "unknown fit 'fastest'"),
+    ],
+)
+def test_a_bad_fit_text_is_refused_with_what_is_wrong(text: str, expected: str) -> None:
+    with pytest.raises(posterior_fit.UnknownFitError, match=expected):
+        posterior_fit.get_fit(text, images=True)
+
+
 def test_rollouts_go_in_chunks_and_report_progress(monkeypatch) -> None:
     monkeypatch.setattr(evaluation, "ROLLOUT_CHUNK", 64)
     seen = []
