@@ -6,6 +6,14 @@ writes checkpoints, honours ``should_stop``) with arrays in the checkpoint layou
 Real trainings share one persistent JAX compilation cache for the session (inherited by the
 training subprocesses some tests start), small computations included, so each distinct jitted
 function compiles once; it is set in ``pytest_configure``, before any test module imports JAX.
+XLA compiles at optimisation level 1 without its expensive LLVM passes (:data:`FAST_COMPILE`,
+inherited too): most real tests are compile time (the per-parameter update compiles in 9 to 11 s
+instead of 22 to 26), and measured, the suite took 698 s instead of 874. Results move by rounding
+only (the paper gradient test's mean cosine 0.334 against 0.375; the torch and JAX fits agree);
+level 0 compiles no faster than level 1 and moved the torch-JAX fit comparison by 0.25 nats.
+Torch steps run eagerly (``OPEB_TORCH_COMPILE=0``, inherited the same way): inductor's compile of a
+step costs tens of seconds on a cold cache, several minutes while the other worker holds the other
+core, and computes what the eager step does (``test_torch_learner.py`` checks that, when asked).
 """
 
 from __future__ import annotations
@@ -32,6 +40,9 @@ from opeb_cli.checkpoint import Checkpoint, save_checkpoint
 from opeb_cli.config import Config, policy_sizes
 from opeb_cli.skillset import mlp_to_arrays
 
+# XLA's CPU compiler at optimisation level 1 without its expensive LLVM passes (see the docstring).
+FAST_COMPILE = "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true"
+
 
 def pytest_configure(config: pytest.Config) -> None:
     if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
@@ -39,6 +50,10 @@ def pytest_configure(config: pytest.Config) -> None:
         os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
         os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
         atexit.register(shutil.rmtree, folder, True)
+    os.environ.setdefault("OPEB_TORCH_COMPILE", "0")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "--xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE}".strip()
 
 
 @pytest.fixture(autouse=True)

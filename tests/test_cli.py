@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from conftest import TINY_RUN
 
 import opeb_cli
 import presets
@@ -324,12 +325,17 @@ def test_envs_list_shows_sizes(runner) -> None:
 def test_smoke_preset_trains_and_evaluates_with_the_real_jax_backend(
     runner, workdir, short_fits
 ) -> None:
+    # The session's tiny smoke run (its update is compiled once for all of them), with a quick
+    # evaluation at its last update.
     pytest.importorskip("jax")
-    result = runner.invoke(app, [*SMOKE, "--out", "run"])
+    quick = ["--set", "logging.quick_eval_every=24"]
+    result = runner.invoke(app, [*TINY_RUN, *quick, "--out", "run"])
     assert result.exit_code == 0, result.output
+    rows = [json.loads(line) for line in (workdir / "run" / "metrics.jsonl").open()]
+    assert rows[-1]["updates"] == 24 and np.isfinite(rows[-1]["quick_nats"])
     result = runner.invoke(app, ["eval", "run", "--samples", "500", "--json"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     assert np.isfinite(report["nats"]) and report["skills_executed"] == (
-        SMOKE_UPDATES * SMOKE_CONFIG.interaction.skills_per_phase
+        24 * SMOKE_CONFIG.interaction.skills_per_phase
     )

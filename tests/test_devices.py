@@ -60,6 +60,14 @@ FOUR_DEVICES = textwrap.dedent(
 )
 
 
+def four_device_environment() -> dict[str, str]:
+    """The subprocess's variables: four simulated CPU devices, and XLA's optimisation off. Both
+    states are computed there, under the same flags; the two updates are almost all compile
+    time, which this cuts from about 25 s to 10 s an update function."""
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+    return {**os.environ, "JAX_NUM_CPU_DEVICES": "4", "PYTHONPATH": str(REPO), "XLA_FLAGS": flags}
+
+
 def test_copy_blocks_cover_every_copy_once_in_order() -> None:
     for count in (1, 3, 71, 491):
         for parts in (1, 2, 3, 4, 8):
@@ -146,7 +154,7 @@ def test_one_update_on_four_devices_equals_the_single_device_update(tmp_path: Pa
     pytest.importorskip("jax")
     import json
 
-    env = {**os.environ, "JAX_NUM_CPU_DEVICES": "4", "PYTHONPATH": str(REPO)}
+    env = four_device_environment()
     out = str(tmp_path / "state")
     done = subprocess.run(
         [sys.executable, "-c", FOUR_DEVICES, out, json.dumps(TINY_PER_PARAMETER)],

@@ -176,11 +176,10 @@ def test_two_updates_on_four_devices_equal_the_single_device_updates(tmp_path) -
     data still go through the sharded update.
     """
     import json
-    import os
     import subprocess
     import sys
 
-    from test_devices import FOUR_DEVICES, REPO
+    from test_devices import FOUR_DEVICES, four_device_environment
 
     tiny = {
         "estimator": "paper",
@@ -196,7 +195,7 @@ def test_two_updates_on_four_devices_equal_the_single_device_updates(tmp_path) -
             "copy_lr": 0.0,
         },
     }
-    env = {**os.environ, "JAX_NUM_CPU_DEVICES": "4", "PYTHONPATH": str(REPO)}
+    env = four_device_environment()
     out = str(tmp_path / "state")
     done = subprocess.run(
         [sys.executable, "-c", FOUR_DEVICES, out, json.dumps(tiny)],
