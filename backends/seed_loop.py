@@ -11,7 +11,7 @@ a new checkpoint, as a single run would end, and the others go on.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -72,6 +72,7 @@ def run_seed_loop(
     hooks: Sequence[TrainingHooks],
     resumed: bool,
     seeds: Sequence[int] | None = None,
+    before_checks: Callable[[], None] | None = None,
 ) -> list[SeedOutcome]:
     """Train every seed of ``stack`` (``hooks[i]`` is seed ``i``'s) until each is done, stopped
     or failed; one outcome per seed, in ``hooks``' order.
@@ -79,7 +80,9 @@ def run_seed_loop(
     ``config`` is the seeds' shared config (their budget and ``logging.*``); ``resumed``: the
     seeds continue checkpoints at their current update count, all the same. ``seeds``: each
     seed's number (its restarts' seeds derive from it, :mod:`backends.restart`); ``config.seed``
-    for all when not given.
+    for all when not given. ``before_checks`` is called once per update, after the step and
+    before any seed's hooks: the stacked trainer hands a pending Ctrl-C to every seed's hooks
+    there, so that one arriving between two seeds' checks stops them all at the same update.
     """
     seeds = list(seeds) if seeds is not None else [config.seed] * len(hooks)
     log = config.logging
@@ -92,6 +95,8 @@ def run_seed_loop(
     outcomes: dict[int, SeedOutcome] = {}
     while members and stack.counters[0]["updates"] < config.budget.updates:
         results = stack.step()
+        if before_checks is not None:
+            before_checks()
         staying: list[int] = []
         for position, (member, result) in enumerate(zip(members, results)):
             counters = stack.counters[position]

@@ -94,7 +94,13 @@ class _SeedHooks(RunHooks):
 
 
 class _Stop:
-    """The signals seen: the first stops every seed's hooks, the second aborts."""
+    """The signals seen: the first stops every seed's hooks at the next :meth:`deliver`, the
+    second aborts.
+
+    The handler only notes the signal: it runs between any two lines of the seed loop, and
+    stopping the hooks there would stop the seeds asked after it one update before those asked
+    before it.
+    """
 
     def __init__(self, console: Console) -> None:
         self.console = console
@@ -109,8 +115,14 @@ class _Stop:
             raise KeyboardInterrupt
         _say(self.console, f"{signals.reason_of(signum)}: every seed stops after this update and "
                            "writes its checkpoint (press Ctrl-C again to abort them)")  # fmt: skip
+
+    def deliver(self) -> None:
+        """Stop every seed's hooks not yet stopped by a signal, if one was seen."""
+        if not self.count:
+            return
         for hooks in self.hooks:
-            hooks.interrupt(signum, frame)
+            if signals.exit_code_of(hooks.stop_reason) is None:
+                hooks.interrupt(self.signum, None)
 
     @property
     def code(self) -> int:
@@ -173,8 +185,7 @@ def _train_group(
         for plan in group:
             hooks.append(_open_seed(plan, run, tensorboard, shown[plan.seed], opened))
         stop.hooks = hooks
-        for seed_hooks in hooks if stop.count else []:  # a signal while the folders were made
-            seed_hooks.interrupt(stop.signum, None)
+        stop.deliver()  # a signal while the folders were made
         learners = []
         for plan, seed_hooks in zip(group, hooks):
             learner = Learner(plan.config)
@@ -195,6 +206,7 @@ def _train_group(
                     hooks,
                     resumed=group[0].resume is not None,
                     seeds=[plan.seed for plan in group],
+                    before_checks=stop.deliver,
                 )
         finally:
             stop.hooks = []

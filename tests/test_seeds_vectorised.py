@@ -249,3 +249,46 @@ def test_the_seed_loop_records_and_checkpoints_each_seed_as_its_single_loop_woul
     assert [outcome.error is None for outcome in outcomes] == [True, True, False]
     assert hooks[2].calls[-1] == ("checkpoint", 5, 205.0)
     assert all(call[1] <= 5 for call in hooks[2].calls if call[0] != "quick_eval")
+
+
+class Interruptible(Calls):
+    """A seed's hooks that a Ctrl-C stops, as ``RunHooks`` are; ``press`` is (the stacked
+    trainer's signal handler, the update whose record presses Ctrl-C)."""
+
+    def __init__(self, press: tuple[Any, int] | None = None) -> None:
+        super().__init__()
+        self.stop_reason: str | None = None
+        self.press = press
+
+    def record(self, metrics: dict[str, Any]) -> None:
+        super().record(metrics)
+        if self.press is not None and metrics["updates"] == self.press[1]:
+            self.press[0].handle(signal.SIGINT, None)
+
+    def interrupt(self, signum: int, frame: Any) -> None:
+        self.stop_reason = "Ctrl-C (SIGINT)"
+
+    def should_stop(self) -> bool:
+        return self.stop_reason is not None
+
+
+def test_a_ctrl_c_between_two_seeds_checks_stops_every_seed_at_the_same_update() -> None:
+    from io import StringIO
+
+    from rich.console import Console
+
+    from opeb_cli.stacked_seeds import _Stop
+
+    config = Config.model_validate(
+        {"budget": {"updates": 10},
+         "logging": {"log_every": 1, "quick_eval_every": 100, "checkpoint_every": 100}}
+    )  # fmt: skip
+    stop = _Stop(Console(file=StringIO()))
+    # Ctrl-C while seed 1 records update 4, after seed 0 was asked whether to stop at update 4:
+    # handled at once, it stopped seed 1 at update 4 and seed 0 at update 5.
+    hooks = [Interruptible(), Interruptible((stop, 4))]
+    stop.hooks = hooks
+    stack = FakeStack([FakeLearner(0), FakeLearner(1)])
+    outcomes = run_seed_loop(stack, config, hooks, resumed=False, before_checks=stop.deliver)
+    assert [outcome.counters["updates"] for outcome in outcomes] == [5, 5]
+    assert [seed_hooks.calls[-1][:2] for seed_hooks in hooks] == [("checkpoint", 5)] * 2
