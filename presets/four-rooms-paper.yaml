@@ -2,8 +2,8 @@
 # outputs theta, an outer actor f_psi for l, one persistent copy of the latent model,
 # abstraction, posterior and KL critic per policy parameter (490 of them) trained on its own
 # candidates (l~, theta~_i), inner critics Q_kappa_i(l~, theta~_i) and an outer critic Q_nu(l~).
-# See docs/algorithm.md, "The paper estimator". The budget is the per-parameter preset's; no
-# result of this preset has been measured yet.
+# See docs/algorithm.md, "The paper estimator". The budget is the per-parameter preset's. Seed 0,
+# beside a per-parameter run: 5.740 nats in 374 updates (docs/results.md).
 description: Four rooms, the paper's nested bandits with 490 persistent copies (estimator paper), 28 minutes on 2 CPU cores.
 env: four-rooms
 estimator: paper
