@@ -64,7 +64,9 @@ def four_device_environment() -> dict[str, str]:
     """The subprocess's variables: four simulated CPU devices, and XLA's optimisation off. Both
     states are computed there, under the same flags; the two updates are almost all compile
     time, which this cuts from about 25 s to 10 s an update function."""
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+    kept = [flag for flag in os.environ.get("XLA_FLAGS", "").split()
+            if not flag.startswith("--xla_backend_optimization_level")]  # the suite's level 1
+    flags = " ".join([*kept, "--xla_backend_optimization_level=0"])
     return {**os.environ, "JAX_NUM_CPU_DEVICES": "4", "PYTHONPATH": str(REPO), "XLA_FLAGS": flags}
 
 
