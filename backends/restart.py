@@ -14,9 +14,11 @@ skill executed still counts, and the run still ends at its update budget).
 
 The check reads ``restart.metric``: the reward's ``log q`` of that update (``four-rooms``), or
 the nats of the quick evaluation made at that update (``quick_nats``; four-rooms-pick-place,
-whose stalled seeds have an ordinary ``log q``). The decision and two counters kept in the
-checkpoint (``restarts``, ``restarted_at``) make a resumed run restart exactly where an
-uninterrupted one would; in a run of several processes process 0 decides for all.
+whose stalled seeds have an ordinary ``log q``), or the side of the skill cube that the outer
+bandit has learnt (``skill_side``; qr-pick-place, whose short seed's cube shrank early). The
+decision and two counters kept in the checkpoint (``restarts``, ``restarted_at``) make a resumed
+run restart exactly where an uninterrupted one would; in a run of several processes process 0
+decides for all.
 """
 
 from __future__ import annotations
@@ -31,6 +33,11 @@ from opeb_cli.config import Config
 
 KEPT_PREFIXES = ("replay.", "reward.obs_mean", "reward.obs_std")  # what a restart keeps
 RESTART_COUNTERS = (("restarts", int), ("restarted_at", int))
+METRIC_NAMES = {  # restart.metric: its name in a restart's message, and its unit
+    "log_q": ("log q", " nats"),
+    "quick_nats": ("quick nats", " nats"),
+    "skill_side": ("skill side", ""),
+}
 
 
 def restart_seed(seed: int, restarts: int) -> int:
@@ -57,9 +64,9 @@ def restart_reason(
     value = metrics.get(settings.metric)
     if value is None or value >= settings.below:
         return None
-    name = "log q" if settings.metric == "log_q" else "quick nats"
+    name, unit = METRIC_NAMES[settings.metric]
     return (
-        f"{name} {value:.2f} < restart.below {settings.below:g} nats at update "
+        f"{name} {value:.2f} < restart.below {settings.below:g}{unit} at update "
         f"{counters['updates']}: policy, skill side and reward functions drawn afresh "
         f"(restart {restarts + 1} of at most {settings.max})"
     )

@@ -449,23 +449,26 @@ class EbConfig(_Section):
 
 class RestartConfig(_Section):
     """Re-draw a learner that stalled (docs/algorithm.md, "A folded skill map"): ``after``
-    updates after its start (or its last restart), if ``metric`` (the reward's ``log q``, or
-    the quick evaluation's nats) is below ``below``, the policy, the skill side, the reward
-    functions and their optimisers are drawn afresh; the replay buffer, observation
-    statistics, random state and counters are kept, so the run still ends at its budget."""
+    updates after its start (or its last restart), if ``metric`` (the reward's ``log q``, the
+    quick evaluation's nats, or the side of the skill cube) is below ``below``, the policy, the
+    skill side, the reward functions and their optimisers are drawn afresh; the replay buffer,
+    observation statistics, random state and counters are kept, so the run still ends at its
+    budget."""
 
-    metric: Literal["log_q", "quick_nats"] = Field(
+    metric: Literal["log_q", "quick_nats", "skill_side"] = Field(
         "log_q",
         description=(
-            "What the check reads: the reward's log q of that update, or the quick evaluation's "
-            "nats (then restart.after must be a multiple of logging.quick_eval_every)."
+            "What the check reads: the reward's log q of that update, the quick evaluation's "
+            "nats (then restart.after must be a multiple of logging.quick_eval_every), or the "
+            "side of the skill cube that the outer bandit has learnt."
         ),
     )
     below: float | None = Field(
         None,
         description=(
-            "The metric's value (nats) below which a run counts as stalled at its check; null "
-            "never restarts. OPEB's only: the baselines (algo eb, vic, gcrl) never restart."
+            "The metric's value (nats; for skill_side, the side) below which a run counts as "
+            "stalled at its check; null never restarts. OPEB's only: the baselines (algo eb, "
+            "vic, gcrl) never restart."
         ),
     )
     after: int = Field(

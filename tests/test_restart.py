@@ -92,6 +92,16 @@ def test_the_decision_can_read_the_quick_evaluation():
         _config("jax", "logging.quick_eval_every=100", *sets)
 
 
+def test_the_decision_can_read_the_skill_side():
+    sets = ("restart.metric=skill_side", "restart.below=1.0", "restart.after=250")
+    config = _config("jax", *sets)
+    shrunk = {"log_q": 6.0, "quick_nats": 6.0, "skill_side": 0.86}
+    reason = restart.restart_reason(config, {"updates": 250}, shrunk)
+    assert reason is not None and reason.startswith("skill side 0.86 < restart.below 1 at")
+    assert restart.restart_reason(config, {"updates": 250}, {"skill_side": 1.10}) is None
+    assert restart.restart_reason(config, {"updates": 250}, {"log_q": 0.5}) is None
+
+
 def test_a_restart_keeps_the_replay_statistics_and_random_state_only():
     current = {
         "policy.theta": np.ones(3),
