@@ -4,9 +4,9 @@
 # skill only (one start state). Quick checks are sparse: each fits an image posterior. As in
 # four-rooms, the policy's output layer starts ten times larger (init_scale 1.0), the skill cube
 # three times wider (skill_side.initial 3), and the first 200 updates' replay KL is free up to
-# 2 nats, falling to 0: without them seeds 3 and 4 of 0-4 stalled (log q near 2.5 at update 250,
-# quick nats 3.2 to 3.4 at update 500, against 5.0 to 5.5 for seeds 0-2); with them they read
-# 4.89 and 5.19 there (docs/algorithm.md, "A stall on qr-nav"). Seeds 0-2 are not yet retrained.
+# 2 nats, falling to 0: without them seeds 3 and 4 of 0-4 stalled (log q near 2.5 at update 250;
+# 3.667 and 3.564 nats, against 5.44 to 5.99 for seeds 0-2); with them they read 6.180 and 5.754
+# (docs/algorithm.md, "A stall on qr-nav"). Seeds 0-2 are not yet retrained with them.
 description: RGB QR code navigation, pathwise gradient of the reward, 2,000 updates.
 env: qr-nav
 estimator: pathwise
