@@ -111,7 +111,6 @@ def measure(preset: str, repeats: int) -> dict:
     return {
         "preset": preset,
         "n_theta": n_theta,
-        "copies": n_theta,
         "repeats": repeats,
         "update_seconds": update,
         "first_call_seconds": timed["update"]["first"],
@@ -124,12 +123,9 @@ def measure(preset: str, repeats: int) -> dict:
 
 def project(result: dict, devices: int, updates: int) -> dict:
     """Seconds per update and for ``updates`` updates with the copies over ``devices``."""
-    parts = result["components_seconds"]
-    serial = result["phase_one_seconds"] + sum(v for k, v in parts.items() if k != "copies")
-    per_update = {
-        "here": result["phase_one_seconds"] + result["update_seconds"],
-        f"{devices} devices": serial + parts["copies"] / devices,
-    }
+    here = result["phase_one_seconds"] + result["update_seconds"]
+    copies = result["components_seconds"]["copies"]  # the components sum to the update
+    per_update = {"here": here, f"{devices} devices": here - copies + copies / devices}
     return {
         "devices": devices,
         "updates": updates,
@@ -151,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     result["projection"] = project(result, args.devices, updates)
     update = result["update_seconds"]
     print(
-        f"{args.preset}: |theta| {result['n_theta']} ({result['copies']} copies), median of "
+        f"{args.preset}: |theta| {result['n_theta']} ({result['n_theta']} copies), median of "
         f"{args.repeats} (seconds on this machine; first call, with compilation, "
         f"{result['first_call_seconds']:.1f} s)"
     )
