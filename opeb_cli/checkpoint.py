@@ -13,6 +13,10 @@ The skillset and reward functions (read by :mod:`opeb_cli.skillset`, evaluation 
 - ``reward.<net>.<i>.weight`` ``[in, out]`` / ``.bias`` ``[out]`` for ``latent_model`` (input:
   ``D`` + 1 candidate feature), ``abstraction`` (``O`` + 1), ``posterior`` (latent + 1);
   ``reward.kl_critic.<i>.weight`` ``[K, in, out]`` / ``.bias`` ``[K, out]`` (the ensemble, stacked);
+  on image tasks ``abstraction``'s input is ``reward.abstraction_encoder.<i>.*`` (the pointwise
+  encoder, ``[in, out]`` per layer, ``O`` replaced by twice its last width) and, with
+  ``reward.abstraction_keypoints`` set, ``reward.abstraction_keypoints.<i>.*`` beside it (a
+  ``[3, 3, in, out]`` convolution then ``[in, out]`` ones, three inputs per last-layer map);
 - ``reward.obs_mean`` / ``reward.obs_std`` ``[O]``: the standardisation of ``s_n``.
 
 The replay buffer (a FIFO ring): ``replay.s0`` ``[C, O]``, ``replay.a`` ``[C, D]``,

@@ -244,6 +244,15 @@ class RewardConfig(_Section):
             "latent model (the rest pulls the latent model back); 0.5 is the plain KL."
         ),
     )
+    abstraction_keypoints: list[Width] = Field(
+        [],
+        max_length=4,
+        description=(
+            "Image tasks: channels of a keypoint encoder beside the abstraction's pointwise one "
+            "(a 3x3 convolution to the first, 1x1 convolutions to the rest; each last-layer map "
+            "gives its soft-argmax position and peak). [] reads the pointwise encoder alone."
+        ),
+    )
     kl_free_nats: float = Field(
         0.0,
         ge=0,
@@ -661,3 +670,15 @@ def abstraction_encoder_sizes(env: Any) -> list[int]:
     if env.image_shape is None:
         return []
     return [env.image_shape[2], *ENCODER_CHANNELS]
+
+
+def abstraction_keypoint_sizes(env: Any, config: Config) -> list[int]:
+    """Widths of the abstraction's keypoint encoder (``reward.abstraction_keypoints``), ``[]``
+    without one: the image's channels, then the configured ones.
+
+    Its output, each last-layer map's soft-argmax position and peak (``3 x`` the last width),
+    joins the pointwise encoder's (see :func:`backends.core.keypoint_encoder_apply`).
+    """
+    if env.image_shape is None or not config.reward.abstraction_keypoints:
+        return []
+    return [env.image_shape[2], *config.reward.abstraction_keypoints]

@@ -8,7 +8,10 @@
 # against 4.53 nats (6.00 run alone), seed 1 3.79 against 4.36 (README). The latent channel is
 # coarser than in the other presets (latent_min_log_std -3 against -4): with the larger start its
 # replay KL and log q had grown to 5-6 and 10 nats; at -3, seeds 0 and 1 gave 6.73 and 4.35
-# against 6.25 and 3.79 (README).
+# against 6.25 and 3.79 (README). The abstraction reads, beside the pointwise encoder, a 3x3
+# keypoint encoder of 8 then 4 channels (reward.abstraction_keypoints): the pointwise one sees no
+# neighbourhood, so it sets the black object on the QR background apart poorly; seed 1 read
+# 7.197 nats with it against 5.620 without (docs/algorithm.md, "qr-pick-place").
 description: RGB QR code pick-and-place, pathwise gradient of the reward, 2,000 updates.
 env: qr-pick-place
 estimator: pathwise
@@ -31,6 +34,7 @@ reward:
   batch: 128
   latent_min_log_std: -3.0
   kl_warmup_steps: 8000
+  abstraction_keypoints: [8, 4]
 logging:
   log_every: 50
   quick_eval_every: 500

@@ -185,8 +185,11 @@ PER_PARAMETER = with_section(
     with_section(tiny_config(estimator="per-parameter"), "policy", optimizer="sgd"),
     "reward", kl_critics=1, kl_warmup_steps=10, kl_warmup_start=0.3,
 )
-# An image task: the copies read the shared image encoder's features of the replay buffer.
-PER_PARAMETER_IMAGE = PER_PARAMETER.model_copy(update={"env": "qr-nav"})
+# An image task: the copies read the shared image encoders' features of the replay buffer (the
+# pointwise one and, beside it, a keypoint encoder: reward.abstraction_keypoints).
+PER_PARAMETER_IMAGE = with_section(
+    PER_PARAMETER.model_copy(update={"env": "qr-nav"}), "reward", abstraction_keypoints=[4, 2]
+)
 CONFIGS = {
     "pathwise": PATHWISE,
     "per-parameter": PER_PARAMETER,
@@ -280,6 +283,7 @@ def test_per_parameter_updates_agree_with_jax(jax_learners, name: str) -> None:
     # 71 copies (four-rooms; 55 on qr-nav, whose copies share the image encoder), 2 antithetic
     # pairs each, Adam fine-tuning of the copies, SGD on theta.
     jl, state, estimator = twins(jax_learners, name)
+    initial = state.to_arrays()
     for seed in (21, 22) if name == "per-parameter" else (21,):  # one image update: its cost
         key = jax.random.PRNGKey(seed)
         draws = jax_per_parameter_draws(jl, key, estimator.n_copies)
@@ -292,15 +296,22 @@ def test_per_parameter_updates_agree_with_jax(jax_learners, name: str) -> None:
     if name == "per-parameter":
         assert_close_arrays(jl.arrays(), full_arrays(state, estimator))
         return
-    # The image encoder's parameters are compared through what they compute. Some of their
+    # The pointwise image encoder's parameters are compared through what they compute. Some of their
     # gradients are zero but for rounding (a bias of the last layer shifts a channel's map where
     # the ReLU is open, which the soft-argmax ignores), and Adam turns that rounding into steps
     # of a full learning rate (measured: 1e-3 on one bias). The features agree.
     assert_close_arrays(jl.arrays(), full_arrays(state, estimator), skip="abstraction_encoder")
+    keypoints = "reward.abstraction_keypoints.0.weight"  # trained, not only carried along
+    assert not np.allclose(state.to_arrays()[keypoints], initial[keypoints], atol=1e-5)
     jax_features = jax_per_parameter.copy_inputs(jl.problem, jl.state)[1]["s_n"]
     torch_features = torch_per_parameter.copy_inputs(estimator.problem, state)[0]
-    assert torch_features.shape == (PER_PARAMETER_IMAGE.interaction.replay_capacity, 8)
-    np.testing.assert_allclose(torch_features.numpy(), np.asarray(jax_features), atol=1e-4)
+    # 2 x 4 pointwise coordinates, then 3 x 2 keypoint coordinates and peaks.
+    assert torch_features.shape == (PER_PARAMETER_IMAGE.interaction.replay_capacity, 8 + 6)
+    # The pointwise coordinates carry that rounding's steps (measured: up to 1.2e-4 on one
+    # channel after one update); the keypoint encoder's outputs agree to float32 tolerance.
+    torch_features, jax_features = torch_features.numpy(), np.asarray(jax_features)
+    np.testing.assert_allclose(torch_features[:, :8], jax_features[:, :8], atol=3e-4)
+    np.testing.assert_allclose(torch_features[:, 8:], jax_features[:, 8:], atol=2e-5)
 
 
 def test_the_parity_check_notices_a_different_draw(jax_learners) -> None:

@@ -35,6 +35,7 @@ from opeb_cli.config import (
     Config,
     InteractionConfig,
     abstraction_encoder_sizes,
+    abstraction_keypoint_sizes,
     exploring_layout,
     policy_sizes_of,
     policy_start_input,
@@ -220,6 +221,7 @@ class Learner:
             config.reward.hidden,
             config.reward.kl_critics,
             abstraction_encoder_sizes(env),
+            abstraction_keypoint_sizes(env, config),
         )
         log_side = jnp.asarray(np.log(config.skill_side.initial), jnp.float32)
         capacity = config.interaction.replay_capacity

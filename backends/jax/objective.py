@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from backends import core
 from backends.jax import replay
-from backends.jax.networks import ENCODER
+from backends.jax.networks import ENCODER, KEYPOINTS
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,8 @@ def latent_of_actions(problem: Problem, nets, a, cand):
 def latent_of_states(problem: Problem, nets, s_n, obs_stats, cand):
     """``p_alpha(z_n | s_n)``: mean and log std of the latent of observations ``s_n``.
 
-    Images go through the abstraction's pointwise encoder first (``abstraction_encoder``).
+    Images go through the abstraction's pointwise encoder first (``abstraction_encoder``), and
+    its keypoint encoder beside it where there is one (``abstraction_keypoints``).
     """
     return _latent(
         problem, nets["abstraction"], abstraction_inputs(problem, nets, s_n, obs_stats), cand
@@ -91,16 +92,20 @@ def latent_of_states(problem: Problem, nets, s_n, obs_stats, cand):
 
 
 def abstraction_inputs(problem: Problem, nets, s_n, obs_stats) -> jax.Array:
-    """What the abstraction's MLP reads: ``s_n`` standardised, then encoded if it is an image."""
+    """What the abstraction's MLP reads: ``s_n`` standardised, then encoded if it is an image
+    (the pointwise encoder's coordinates, then any keypoint encoder's keypoints and peaks)."""
     mean, std = obs_stats
     x = (s_n - mean) / std
     if ENCODER in nets:
-        x = core.pixel_encoder_apply(
-            nets[ENCODER],
-            x,
-            problem.image_shape,
-            detach=jax.lax.stop_gradient,
+        features = core.pixel_encoder_apply(
+            nets[ENCODER], x, problem.image_shape, detach=jax.lax.stop_gradient
         )
+        if KEYPOINTS in nets:
+            keypoints = core.keypoint_encoder_apply(
+                nets[KEYPOINTS], x, problem.image_shape, jax.lax.stop_gradient
+            )
+            features = jnp.concatenate([features, keypoints], axis=-1)
+        return features
     return x
 
 

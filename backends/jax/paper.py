@@ -51,7 +51,7 @@ import optax
 from backends import core
 from backends.core import count_parameters
 from backends.jax import objective, sharding, steps
-from backends.jax.networks import CANDIDATE_FEATURES, ENCODER
+from backends.jax.networks import CANDIDATE_FEATURES, ENCODERS
 from backends.jax.pathwise import decaying
 from backends.jax.per_parameter import _policy_optimiser, copy_inputs
 from opeb_cli.config import Config
@@ -61,7 +61,7 @@ EPS_CLIP = 3.0  # the candidates' normalised noise is clipped to +-3 (keeps feat
 
 def copy_heads(nets: dict) -> dict:
     """The networks a persistent copy owns: the shared ones without the image encoder."""
-    return {name: layers for name, layers in nets.items() if name != ENCODER}
+    return {name: layers for name, layers in nets.items() if name not in ENCODERS}
 
 
 def cosine(a: jax.Array, b: jax.Array) -> jax.Array:

@@ -35,7 +35,7 @@ import optax
 
 from backends.core import count_parameters
 from backends.jax import objective, sharding, steps
-from backends.jax.networks import CANDIDATE_FEATURES, ENCODER
+from backends.jax.networks import CANDIDATE_FEATURES, ENCODER, ENCODERS
 from backends.jax.pathwise import decaying
 from opeb_cli.config import Config
 
@@ -61,7 +61,7 @@ def copy_inputs(problem, state: dict) -> tuple[dict, dict, tuple[jax.Array, jax.
         objective.abstraction_inputs(problem, nets, buffer["s_n"], obs_stats)
     )
     width = features.shape[-1]
-    heads = {name: layers for name, layers in nets.items() if name != ENCODER}
+    heads = {name: layers for name, layers in nets.items() if name not in ENCODERS}
     identity = (jnp.zeros(width, features.dtype), jnp.ones(width, features.dtype))
     return heads, {**buffer, "s_n": features}, identity
 

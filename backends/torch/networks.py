@@ -27,7 +27,9 @@ from backends.core import layer_shapes
 from opeb_cli.skillset import mlp_from_arrays, mlp_to_arrays
 
 CANDIDATE_FEATURES = 1
-ENCODER = "abstraction_encoder"
+ENCODER = "abstraction_encoder"  # the abstraction's pointwise image encoder, on image tasks
+KEYPOINTS = "abstraction_keypoints"  # a 3x3 keypoint encoder beside it (reward.*)
+ENCODERS = (ENCODER, KEYPOINTS)  # what the parameter-specific copies share rather than own
 NETS = ("latent_model", "abstraction", "posterior", "kl_critic")
 
 Layers = list[tuple[torch.Tensor, torch.Tensor]]
@@ -77,18 +79,25 @@ def init_reward_networks(
     hidden: list[int],
     kl_critics: int,
     encoder_sizes: list[int] | None = None,
+    keypoint_sizes: list[int] | None = None,
 ) -> dict[str, Layers]:
     """The four reward networks: latent model, abstraction, posterior, KL-critic ensemble.
 
     With ``encoder_sizes`` (image observations) the abstraction reads ``s_n`` through the
     pointwise image encoder ``abstraction_encoder`` of those widths, whose soft-argmax
     coordinates (twice its last width) replace the observation as the abstraction's input.
+    With ``keypoint_sizes`` as well, a keypoint encoder ``abstraction_keypoints`` of those widths
+    (:func:`init_keypoint_encoder`, drawn last) adds its keypoints and peaks (three times its
+    last width).
     """
     c = CANDIDATE_FEATURES
     nets = {}
     if encoder_sizes:
         nets[ENCODER] = init_mlp(generator, list(encoder_sizes))
         obs_dim = 2 * encoder_sizes[-1]
+        if keypoint_sizes:
+            nets[KEYPOINTS] = []  # drawn last, so the other networks' draws do not move
+            obs_dim += 3 * keypoint_sizes[-1]
     nets |= {
         "latent_model": init_mlp(generator, [action_dim + c, *hidden, 2 * latent_dim], 0.5),
         "abstraction": init_mlp(generator, [obs_dim + c, *hidden, 2 * latent_dim], 0.5),
@@ -101,7 +110,23 @@ def init_reward_networks(
     ]
     for name in NETS:
         nets[name][0][0][..., -c:, :] = 0.0
+    if KEYPOINTS in nets:
+        nets[KEYPOINTS] = init_keypoint_encoder(generator, list(keypoint_sizes))
     return nets
+
+
+def init_keypoint_encoder(generator: torch.Generator, sizes: list[int]) -> Layers:
+    """A 3x3 convolution ``[3, 3, in, out]`` then 1x1 ones ``[in, out]``, LeCun-normal over each
+    layer's fan-in, zero biases (the layout of :func:`backends.core.keypoint_encoder_apply`)."""
+    layers = []
+    for index, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        shape = (3, 3, fan_in, fan_out) if index == 0 else (fan_in, fan_out)
+        taps = 9 if index == 0 else 1
+        weight = torch.randn(shape, generator=generator, device=generator.device)
+        layers.append(
+            (weight / math.sqrt(taps * fan_in), torch.zeros(fan_out, device=generator.device))
+        )
+    return layers
 
 
 def trainable_names(nets: dict[str, Layers]) -> tuple[str, ...]:
@@ -146,7 +171,7 @@ def nets_from_arrays(
     arrays: dict[str, np.ndarray], device: torch.device | str = "cpu"
 ) -> dict[str, Layers]:
     """The inverse of :func:`nets_to_arrays`, as float32 tensors on ``device``."""
-    names = (ENCODER, *NETS) if f"reward.{ENCODER}.0.weight" in arrays else NETS
+    names = tuple(name for name in ENCODERS if f"reward.{name}.0.weight" in arrays) + NETS
     return {
         name: [
             (from_numpy(w, device), from_numpy(b, device))

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from backends import core
 from backends.torch import networks
-from backends.torch.networks import ENCODER, Layers, dense
+from backends.torch.networks import ENCODER, KEYPOINTS, Layers, dense
 
 
 @dataclass(frozen=True)
@@ -87,7 +87,8 @@ def latent_of_actions(problem: Problem, nets: dict, a: torch.Tensor, cand: torch
 def latent_of_states(problem: Problem, nets: dict, s_n, obs_stats, cand: torch.Tensor):
     """``p_alpha(z_n | s_n)``: mean and log std of the latent of observations ``s_n``.
 
-    Images go through the abstraction's pointwise encoder first (``abstraction_encoder``).
+    Images go through the abstraction's pointwise encoder first (``abstraction_encoder``), and
+    its keypoint encoder beside it where there is one (``abstraction_keypoints``).
     """
     return _latent(
         problem, nets["abstraction"], abstraction_inputs(problem, nets, s_n, obs_stats), cand
@@ -95,11 +96,16 @@ def latent_of_states(problem: Problem, nets: dict, s_n, obs_stats, cand: torch.T
 
 
 def abstraction_inputs(problem: Problem, nets: dict, s_n, obs_stats) -> torch.Tensor:
-    """What the abstraction's MLP reads: ``s_n`` standardised, then encoded if it is an image."""
+    """What the abstraction's MLP reads: ``s_n`` standardised, then encoded if it is an image
+    (the pointwise encoder's coordinates, then any keypoint encoder's keypoints and peaks)."""
     mean, std = obs_stats
     x = (s_n - mean) / std
     if ENCODER in nets:
-        x = pixel_features(nets[ENCODER], x, problem.image_shape)
+        features = pixel_features(nets[ENCODER], x, problem.image_shape)
+        if KEYPOINTS in nets:
+            keypoints = keypoint_features(nets[KEYPOINTS], x, problem.image_shape)
+            features = torch.cat([features, keypoints], dim=-1)
+        return features
     return x
 
 
@@ -118,6 +124,15 @@ def pixel_features(layers: Layers, x: torch.Tensor, image_shape) -> torch.Tensor
     maps = h.reshape(-1, height * width, h.shape[-1])
     coordinates = core.spatial_soft_argmax(maps, height, width, detach=torch.Tensor.detach)
     return coordinates.reshape(*lead, rows, coordinates.shape[-1])
+
+
+def keypoint_features(layers: Layers, x: torch.Tensor, image_shape) -> torch.Tensor:
+    """:func:`backends.core.keypoint_encoder_apply` for any leading axes of ``x``: flat images
+    ``[..., rows, H * W * C]`` to keypoints and peaks ``[..., rows, 3K]`` (shared weights)."""
+    lead = x.shape[:-1]
+    flat = x.reshape(-1, x.shape[-1])
+    features = core.keypoint_encoder_apply(layers, flat, image_shape, torch.Tensor.detach)
+    return features.reshape(*lead, features.shape[-1])
 
 
 def kl_critic_values(problem: Problem, kl_layers: Layers, a: torch.Tensor, cand) -> torch.Tensor:

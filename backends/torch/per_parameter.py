@@ -39,15 +39,21 @@ from backends.core import count_parameters
 from backends.torch import draws as draw_lib
 from backends.torch import networks, objective, optim, runtime, steps
 from backends.torch.distributed import Ranks
-from backends.torch.networks import CANDIDATE_FEATURES, ENCODER, from_numpy, to_numpy
+from backends.torch.networks import (
+    CANDIDATE_FEATURES,
+    ENCODER,
+    ENCODERS,
+    from_numpy,
+    to_numpy,
+)
 from backends.torch.objective import Problem
 from backends.torch.state import State
 from opeb_cli.config import Config
 
 
 def copy_names(nets: dict) -> tuple[str, ...]:
-    """The networks every copy owns and fine-tunes: Eq. 7's, less the shared image encoder."""
-    return tuple(name for name in networks.trainable_names(nets) if name != ENCODER)
+    """The networks every copy owns and fine-tunes: Eq. 7's, less the shared image encoders."""
+    return tuple(name for name in networks.trainable_names(nets) if name not in ENCODERS)
 
 
 def copy_inputs(problem: Problem, state: State):

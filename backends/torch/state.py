@@ -23,6 +23,7 @@ from environments import Environment
 from opeb_cli.config import (
     Config,
     abstraction_encoder_sizes,
+    abstraction_keypoint_sizes,
     policy_sizes_of,
     policy_start_input,
 )
@@ -107,6 +108,7 @@ def initial_state(config: Config, env: Environment, generator: torch.Generator) 
         config.reward.hidden,
         config.reward.kl_critics,
         abstraction_encoder_sizes(env),
+        abstraction_keypoint_sizes(env, config),
     )
     host = generator.device
     return State(
