@@ -295,13 +295,27 @@ def posterior_features(
     if image_shape is None:
         return x
     if encoder == "both":
-        xp = array_namespace(x)
-        pointwise = pixel_encoder_apply(params["encoder"], x, image_shape, detach=detach)
-        keypoints = keypoint_encoder_apply(params["keypoints"], x, image_shape, detach)
-        return xp.concat([pointwise, keypoints], axis=-1)
+        return side_by_side_features(params["encoder"], params["keypoints"], x, image_shape, detach)
     if encoder == "keypoints":
         return keypoint_encoder_apply(params["encoder"], x, image_shape, detach)
     return pixel_encoder_apply(params["encoder"], x, image_shape, detach=detach)
+
+
+def side_by_side_features(
+    pointwise: MLPParams,
+    keypoints: MLPParams | None,
+    x: Array,
+    image_shape: Sequence[int],
+    detach: Callable[[Array], Array] = _identity,
+) -> Array:
+    """Flat images to the pointwise encoder's coordinates, then (unless ``keypoints`` is None)
+    the keypoint encoder's keypoints and peaks: what the evaluator's ``both`` posterior and the
+    training abstraction with ``reward.abstraction_keypoints`` read."""
+    features = pixel_encoder_apply(pointwise, x, image_shape, detach=detach)
+    if keypoints is None:
+        return features
+    extra = keypoint_encoder_apply(keypoints, x, image_shape, detach)
+    return array_namespace(x).concat([features, extra], axis=-1)
 
 
 def keypoint_features(

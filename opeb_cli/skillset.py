@@ -178,14 +178,13 @@ class Skillset:
         mean, std = self.arrays["reward.obs_mean"], self.arrays["reward.obs_std"]
         x = (s_n - mean) / std
         if self.env.image_shape is not None:
-            x = x.astype(np.float32)
             encoder = mlp_from_arrays(self.arrays, "reward.abstraction_encoder")
-            features = core.pixel_encoder_apply(encoder, x, self.env.image_shape)
+            keypoints = None
             if self.has_network("abstraction_keypoints"):
                 keypoints = mlp_from_arrays(self.arrays, "reward.abstraction_keypoints")
-                extra = core.keypoint_encoder_apply(keypoints, x, self.env.image_shape)
-                features = np.concatenate([features, extra], axis=-1)
-            x = features
+            x = core.side_by_side_features(
+                encoder, keypoints, x.astype(np.float32), self.env.image_shape
+            )
         z_n = self._sample_gaussian("reward.abstraction", x, rng, latent=True)
         return self._decode(z_n, rng)
 

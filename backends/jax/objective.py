@@ -97,15 +97,9 @@ def abstraction_inputs(problem: Problem, nets, s_n, obs_stats) -> jax.Array:
     mean, std = obs_stats
     x = (s_n - mean) / std
     if ENCODER in nets:
-        features = core.pixel_encoder_apply(
-            nets[ENCODER], x, problem.image_shape, detach=jax.lax.stop_gradient
+        return core.side_by_side_features(
+            nets[ENCODER], nets.get(KEYPOINTS), x, problem.image_shape, jax.lax.stop_gradient
         )
-        if KEYPOINTS in nets:
-            keypoints = core.keypoint_encoder_apply(
-                nets[KEYPOINTS], x, problem.image_shape, jax.lax.stop_gradient
-            )
-            features = jnp.concatenate([features, keypoints], axis=-1)
-        return features
     return x
 
 
