@@ -318,7 +318,8 @@ def evaluate(
     fit: Annotated[
         str,
         typer.Option(
-            help="The posterior fit: default (a Gaussian truncated to the skill cube; "
+            help="The posterior fit: default (a Gaussian truncated to the skill cube; for "
+            "images, its head then refined alone on the frozen encoder; "
             "docs/evaluation.md), legacy (the 8,000-step Gaussian fit of the numbers before it: "
             "about 4-5x slower, reads lower), short (the former fast default), polyak (flat "
             "observations: the default's Gaussian), long (images: 5,000 steps); NAME:key=value,... "

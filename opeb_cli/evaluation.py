@@ -224,7 +224,8 @@ def score_samples(
     minibatches all follow from ``seed``, so a seed gives the same nats on the same backend.
     ``backend`` names the framework that fits the posterior (``jax`` or ``torch``), ``fit`` the
     fit's settings (a name of :data:`opeb_cli.posterior_fit.FITS`, or settings); ``steps``
-    (the most steps, and the schedule's length), ``batch`` and ``eval_every`` override them.
+    (the most steps, and the schedule's length; an image fit's head phase takes at most as many),
+    ``batch`` and ``eval_every`` override them.
     ``image_shape`` (rows, cols, channels) marks ``s_n`` as flattened images: the posterior then
     reads them through the fit's convolutional encoder.
     """
@@ -291,6 +292,8 @@ def _settings(
     changes: dict[str, Any] = {}
     if steps is not None:
         changes.update(max_steps=steps, min_steps=min(settings.min_steps, steps))
+        if settings.head_steps:  # an image fit's head phase is capped the same way
+            changes["head_steps"] = min(settings.head_steps, steps)
     if batch is not None:
         changes["batch"] = batch
     if eval_every is not None:

@@ -26,7 +26,9 @@ owns everything of the posterior fit that is the same whatever framework runs it
 - the loop: AdamW steps (weight decay 0 is Adam) with a step size that optionally rises linearly
   for ``warmup`` steps and is then cosine-decayed, in chunks of ``eval_every`` steps, keeping the
   parameters with the best mean validation log-likelihood, and stopping once ``patience`` checks
-  in a row (after ``min_steps``) found nothing better;
+  in a row (after ``min_steps``) found nothing better; for images, optionally a second phase
+  (``head_steps``, :func:`refine_head`) that trains the MLP head alone on the features of the
+  encoder frozen at the kept parameters;
 - optionally (``ema`` > 0) an exponential moving average of the weights (Polyak averaging), with
   the per-step decays of :func:`ema_decays`: the average, not the weights, is what the
   validation checks score, what is kept and what scores the held-out split; the optimiser's
@@ -91,6 +93,14 @@ class FitSettings:
     # with the truncated head, this fraction of ``max_steps`` first descends the plain Gaussian's
     # loss (the same outputs); validation, keeping and scoring use the truncated density always
     gaussian_start: float = 0.0
+    # images only: after the fit above, the encoder is frozen at the kept parameters, every
+    # image is encoded once, and the MLP alone takes this many more steps on those features
+    # (its own cosine schedule from ``head_learning_rate``, minibatches of ``head_batch``, the
+    # truncated loss, checks every ``eval_every``), keeping the best on validation from the
+    # kept parameters on; 0: no such phase. A head step costs about a fifth of a full one.
+    head_steps: int = 0
+    head_learning_rate: float = 4e-3
+    head_batch: int = 128
 
     def replace(self, **changes: Any) -> FitSettings:
         """A copy with ``changes``; the name gets a ``*`` when anything changed."""
@@ -157,9 +167,11 @@ DEFAULT = POLYAK.replace(
 # The default, images: the truncated head as for flat observations, reading each image through
 # the pointwise encoder and a keypoint one (a 3x3 convolution, two 1x1; each last map's soft-argmax
 # position and peak) side by side: either alone read lower on one of the two image tasks. 3,000
-# steps of 128 at 4e-3, validated every 250 (a check of 5,000 images costs about 17 steps), keep it
-# within a quarter of the legacy fit's time. It is not converged (docs/evaluation.md): every
-# doubling of the steps still reads 0.1 to 0.8 nats more.
+# steps of 128 at 4e-3, validated every 250 (a check of 5,000 images costs about 17 steps), then
+# 4,000 steps of the head alone on the frozen encoder's features (about a fifth of a full step
+# each), take about a third of the legacy fit's time. The head phase read 0.11 and 0.26 nats
+# more on a qr-nav and a qr-pick-place checkpoint; the encoder is still not converged
+# (docs/evaluation.md): a 10,000-step joint fit reads more again.
 DEFAULT_IMAGES = SHORT_IMAGES.replace(
     name="default",
     head="truncated",
@@ -170,8 +182,9 @@ DEFAULT_IMAGES = SHORT_IMAGES.replace(
     max_steps=3000,
     min_steps=2300,
     eval_every=250,
+    head_steps=4000,
 )
-# the image default as it was before it took 3,000 steps, with twice its 2,500 steps
+# the image default with 5,000 joint steps checked every 100 (then the same head phase)
 LONG_IMAGES = DEFAULT_IMAGES.replace(name="long", max_steps=5000, min_steps=3800, eval_every=100)
 FITS = {"default": DEFAULT, "legacy": LEGACY, "polyak": POLYAK, "short": SHORT}
 IMAGE_FITS = {
@@ -237,7 +250,7 @@ def _override(settings: FitSettings, item: str) -> tuple[str, Any]:
             value, ok = text, text in _CHOICES.get(key, (text,))
         elif isinstance(current, int):
             value = int(text)
-            ok = value >= (0 if key in ("patience", "warmup") else 1)
+            ok = value >= (0 if key in ("patience", "warmup", "head_steps") else 1)
         else:
             value = float(text)
             # fractions of a schedule or a moving average's decay: at most 1 (the decay below 1)
@@ -273,9 +286,25 @@ class PosteriorTrainer(Protocol):
     def log_prob(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Per-sample ``log q(u | x)`` in nats (float64) under the parameters ``params``."""
 
+    def features(self, params: Any, x: np.ndarray) -> np.ndarray:
+        """Images only: the encoder's output under ``params`` for every row of ``x``, float32
+        ``[rows, features]``, what the MLP head reads."""
+
+    def head_layers(self, params: Any) -> Layers:
+        """The MLP head's layers of ``params`` as float32 NumPy ``(W, b)``."""
+
+
+class Scorer(Protocol):
+    """What scores the held-out split: ``log q(u | x)`` under given parameters."""
+
+    def log_prob(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Per-sample ``log q(u | x)`` in nats (float64) under the parameters ``params``."""
+
 
 # The posterior models u = z / l, so each coordinate lies in [-1/2, 1/2]: the truncated head's box.
 SKILL_HALF_WIDTH = 0.5
+# Images encoded at a time when the head is refined on a frozen encoder (:func:`refine_head`).
+ENCODE_CHUNK = 5000
 # The pointwise branch of the ``both`` encoder: the legacy encoder's channels.
 POINTWISE_CHANNELS = (16, 16)
 # The truncated head's starting log std: that of the uniform distribution on [-1/2, 1/2].
@@ -286,7 +315,7 @@ TRUNCATED_START_LOG_STD = math.log(1.0 / math.sqrt(12.0))
 class FittedPosterior:
     """The best parameters found, the step they were found at, and the backend that scores."""
 
-    trainer: PosteriorTrainer
+    trainer: Scorer
     params: Any
     best_step: int
     steps: int  # steps taken (fewer than ``max_steps`` when it stopped early)
@@ -366,31 +395,123 @@ def fit(
     ``make_trainer(params, train, valid, image_shape, settings)`` is the backend's trainer
     factory. The fit stops at ``settings.max_steps``, or earlier at the first check at or after
     ``min_steps`` that ends ``patience`` checks in a row without a better validation score.
+    For images with ``settings.head_steps``, the head is then refined on the frozen encoder
+    (:func:`refine_head`); the steps and the kept step count both phases' steps.
     """
     image_shape = tuple(image_shape) if image_shape is not None else None
     rng = np.random.default_rng([STREAM_TAG, seed])
     features = head_features(train[0].shape[1], image_shape, settings)
     params = initial_params(rng, features, train[1].shape[1], image_shape, settings)
     trainer = make_trainer(params, train, valid, image_shape, settings)
-    rates = learning_rates(settings.max_steps, settings)
-    decays = ema_decays(settings.max_steps, settings)
-    truncation = truncation_weights(settings.max_steps, settings)
-    best, best_score, best_step, done, stale = trainer.snapshot(), -math.inf, 0, 0, 0
-    for chunk in chunks(settings.max_steps, settings.eval_every):
-        indices = rng.integers(0, len(train[0]), size=(chunk, settings.batch), dtype=np.int32)
-        steps = slice(done, done + chunk)
-        trainer.run(indices, rates[steps], decays[steps], truncation[steps])
+    head_steps = settings.head_steps if image_shape is not None else 0
+    total = settings.max_steps + head_steps
+
+    def report(done: int, best_score: float) -> None:
+        if progress is not None:
+            progress(done, total, best_score)
+
+    best, best_step, done, best_score = _descend(
+        trainer, rng, len(train[0]), settings, settings.max_steps, report
+    )
+    fitted = FittedPosterior(trainer, best, best_step, done, best_score)
+    if head_steps == 0:
+        return fitted
+    return refine_head(make_trainer, fitted, train, valid, rng, settings, report)
+
+
+def _descend(
+    trainer: PosteriorTrainer,
+    rng: np.random.Generator,
+    rows: int,
+    settings: FitSettings,
+    steps: int,
+    report: Callable[[int, float], None],
+    start: tuple[Any, int, float] | None = None,
+    offset: int = 0,
+) -> tuple[Any, int, int, float]:
+    """``steps`` steps of ``trainer`` in chunks of ``settings.eval_every``, each chunk's
+    minibatches drawn from ``rng`` over ``rows`` training rows; after each chunk the validation
+    check, keeping the best (from ``start``, ``(params, step, score)``, when given) and stopping
+    early by :func:`should_stop`. Returns the kept parameters, their step, the steps taken and
+    the kept score; steps are counted from ``offset``."""
+    rates = learning_rates(steps, settings)
+    decays = ema_decays(steps, settings)
+    truncation = truncation_weights(steps, settings)
+    best, best_step, best_score = start or (trainer.snapshot(), 0, -math.inf)
+    done, stale = 0, 0
+    for chunk in chunks(steps, settings.eval_every):
+        indices = rng.integers(0, rows, size=(chunk, settings.batch), dtype=np.int32)
+        taken = slice(done, done + chunk)
+        trainer.run(indices, rates[taken], decays[taken], truncation[taken])
         done += chunk
         score = trainer.validation_score()
         if score > best_score:
-            best, best_score, best_step, stale = trainer.snapshot(), score, done, 0
+            best, best_score, best_step, stale = trainer.snapshot(), score, offset + done, 0
         else:
             stale += 1
-        if progress is not None:
-            progress(done, settings.max_steps, best_score)
+        report(offset + done, best_score)
         if should_stop(done, stale, settings):
             break
-    return FittedPosterior(trainer, best, best_step, done, float(best_score))
+    return best, best_step, offset + done, float(best_score)
+
+
+def head_settings(settings: FitSettings) -> FitSettings:
+    """The settings of :func:`refine_head`'s phase: the head's own step size, minibatch and
+    ``head_steps`` (all taken), the truncated (or Gaussian) loss throughout, no average."""
+    return settings.replace(
+        name=settings.name,
+        learning_rate=settings.head_learning_rate,
+        batch=settings.head_batch,
+        max_steps=settings.head_steps,
+        min_steps=settings.head_steps,
+        warmup=0,
+        ema=0.0,
+        gaussian_start=0.0,
+        head_steps=0,
+    )
+
+
+def refine_head(
+    make_trainer: Any,
+    fitted: FittedPosterior,
+    train: tuple[np.ndarray, np.ndarray],
+    valid: tuple[np.ndarray, np.ndarray],
+    rng: np.random.Generator,
+    settings: FitSettings,
+    report: Callable[[int, float], None],
+) -> FittedPosterior:
+    """The image fit's second phase: the encoder frozen at ``fitted``'s kept parameters, every
+    training and validation image encoded once, and the MLP head alone descending from its kept
+    weights for ``settings.head_steps`` steps on those features (a head step costs a fraction
+    of a full one, so many more fit in the same time). The best on validation is kept, starting
+    from the kept parameters themselves, so it never scores them lower on validation. The
+    result scores an image through the frozen encoder, then the refined head."""
+    encoder: PosteriorTrainer = fitted.trainer  # type: ignore[assignment]
+    encoded = (encoder.features(fitted.params, train[0]), encoder.features(fitted.params, valid[0]))
+    phase = head_settings(settings)
+    head = make_trainer(
+        {"head": encoder.head_layers(fitted.params)}, (encoded[0], train[1]),
+        (encoded[1], valid[1]), None, phase,
+    )
+    start = (head.snapshot(), fitted.best_step, head.validation_score())
+    best, best_step, done, best_score = _descend(
+        head, rng, len(train[0]), phase, phase.max_steps, report, start, fitted.steps
+    )
+    scorer = FrozenEncoder(encoder, fitted.params, head)
+    return FittedPosterior(scorer, best, best_step, done, best_score)
+
+
+class FrozenEncoder:
+    """``log q(u | x)`` of an image posterior whose head was refined on its frozen encoder:
+    the encoder's features under the first phase's kept parameters, then the head's density."""
+
+    def __init__(self, encoder: PosteriorTrainer, encoder_params: Any, head: PosteriorTrainer):
+        self._encoder = encoder
+        self._encoder_params = encoder_params
+        self._head = head
+
+    def log_prob(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self._head.log_prob(params, self._encoder.features(self._encoder_params, x), u)
 
 
 def truncation_weights(steps: int, settings: FitSettings = DEFAULT) -> np.ndarray:

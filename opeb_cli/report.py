@@ -135,14 +135,23 @@ def ensure_trained(config: Config, run_dir: Path, console: Console) -> None:
     run_training(config, backends.get_backend(config.backend), run_dir, console)
 
 
+def is_default_fit(fit: dict[str, Any]) -> bool:
+    """Whether an ``eval.json``'s ``fit`` is the current default fit, setting for setting."""
+    from opeb_cli import posterior_fit
+
+    defaults = (posterior_fit.DEFAULT, posterior_fit.DEFAULT_IMAGES)
+    return any(fit == settings.summary() for settings in defaults)
+
+
 def ensure_evaluated(run_dir: Path, samples: int, console: Console) -> dict[str, Any]:
     """The run's ``eval.json`` (written by the protocol here when missing or smaller)."""
     path = run_dir / "eval.json"
     if path.exists():
         found = json.loads(path.read_text("utf-8"))
         fit = found.get("fit") if isinstance(found.get("fit"), dict) else {}
-        # only evaluations of the default fit are compared: another fit reads other nats
-        if int(found.get("samples", 0)) >= samples and fit.get("name") == "default":
+        # only evaluations of today's default fit are compared: another fit (or the default
+        # of an earlier version, whose settings differ) reads other nats
+        if int(found.get("samples", 0)) >= samples and is_default_fit(fit):
             return found
     from opeb_cli import evaluation
     from opeb_cli.skillset import Skillset

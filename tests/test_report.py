@@ -9,11 +9,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from opeb_cli import report
+from opeb_cli import posterior_fit, report
 from opeb_cli.app import app
 from opeb_cli.checkpoint import Checkpoint, save_checkpoint
 from opeb_cli.config import Config
 from opeb_cli.resolve import ConfigError
+
+DEFAULT_FIT = posterior_fit.DEFAULT.summary()  # what an eval.json of the default fit records
 
 
 def result(algo: str, seed: int, nats: float, skills: int, curve=()) -> report.RunResult:
@@ -72,7 +74,7 @@ def fake_run(
     # each run its own parameters (the same for the same seed, skills and nats)
     theta = np.random.default_rng([seed, skills, round(abs(nats) * 1000)]).normal(size=3)
     save_checkpoint(folder / "run.ckpt", Checkpoint(meta, {"policy.theta": theta}))
-    evaluated = {"nats": nats, "stderr": 0.02, "samples": 500, "fit": {"name": "default"}}
+    evaluated = {"nats": nats, "stderr": 0.02, "samples": 500, "fit": DEFAULT_FIT}
     (folder / "eval.json").write_text(json.dumps(evaluated))
     lines = [{"updates": 2, "skills_executed": skills // 2, "quick_nats": nats / 2},
              {"updates": 4, "skills_executed": skills}]  # fmt: skip
@@ -207,7 +209,7 @@ def test_an_evaluation_by_another_fit_is_scored_again_by_the_default(
 
     class Scored:
         def summary(self) -> dict:
-            return {"nats": 6.0, "stderr": 0.01, "samples": 50_000, "fit": {"name": "default"}}
+            return {"nats": 6.0, "stderr": 0.01, "samples": 50_000, "fit": DEFAULT_FIT}
 
     skillset = SimpleNamespace(env=SimpleNamespace(name="four-rooms"))
     monkeypatch.setattr("opeb_cli.skillset.Skillset.from_checkpoint", lambda ckpt: skillset)
@@ -219,3 +221,9 @@ def test_an_evaluation_by_another_fit_is_scored_again_by_the_default(
     # the default's own evaluation is then used as it is
     assert report.ensure_evaluated(tmp_path / "run", 50_000, Console(quiet=True))["nats"] == 6.0
     assert len(calls) == 1
+    # an evaluation by an earlier version's default (same name, other settings) is scored again
+    earlier = {**DEFAULT_FIT, "max_steps": 2500}
+    stale = {"nats": 4.5, "stderr": 0.02, "samples": 50_000, "fit": earlier}
+    (tmp_path / "run" / "eval.json").write_text(json.dumps(stale))
+    assert report.ensure_evaluated(tmp_path / "run", 50_000, Console(quiet=True))["nats"] == 6.0
+    assert len(calls) == 2

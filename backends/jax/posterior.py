@@ -84,6 +84,19 @@ class JaxPosteriorTrainer:
         log_q = self._tools.log_prob(params, jnp.asarray(x), jnp.asarray(u))
         return np.asarray(log_q, dtype=np.float64)
 
+    def features(self, params: Any, x: np.ndarray) -> np.ndarray:
+        import jax.numpy as jnp
+
+        chunk = posterior_fit.ENCODE_CHUNK
+        parts = [
+            np.asarray(self._tools.features(params, jnp.asarray(x[start : start + chunk])))
+            for start in range(0, len(x), chunk)
+        ]
+        return np.concatenate(parts).astype(np.float32)
+
+    def head_layers(self, params: Any) -> posterior_fit.Layers:
+        return [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in params["head"]]
+
 
 def _log_prob(
     params: Any,
@@ -162,6 +175,11 @@ class _FitTools:
             return _log_prob(params, x, u, image_shape, encoder, activation, head)
 
         self.log_prob = jax.jit(log_prob)
+        self.features = jax.jit(
+            lambda params, x: core.posterior_features(
+                params, x, image_shape, encoder, detach=jax.lax.stop_gradient
+            )
+        )
         self.mean_log_prob = jax.jit(lambda params, x, u: jnp.mean(log_prob(params, x, u)))
 
 

@@ -124,6 +124,19 @@ class TorchPosteriorTrainer:
                               self._activation, self._head)
         return log_q.numpy().astype(np.float64)
 
+    def features(self, params: dict[str, Layers], x: np.ndarray) -> np.ndarray:
+        parts = []
+        with torch.no_grad():
+            for start in range(0, len(x), posterior_fit.ENCODE_CHUNK):
+                rows = _tensor(x[start : start + posterior_fit.ENCODE_CHUNK])
+                parts.append(core.posterior_features(
+                    params, rows, self._image_shape, self._encoder, detach=torch.Tensor.detach
+                ).numpy())
+        return np.concatenate(parts).astype(np.float32)
+
+    def head_layers(self, params: dict[str, Layers]) -> posterior_fit.Layers:
+        return [(w.detach().numpy().copy(), b.detach().numpy().copy()) for w, b in params["head"]]
+
 
 def _log_prob(
     params: dict[str, Layers],
