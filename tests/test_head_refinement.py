@@ -110,7 +110,9 @@ def test_refining_the_head_raises_a_short_image_fit(backend: str) -> None:
     z, images = bright_pixel_images(2_000, seed=3)
     # 60 steps leave the head far from its best on the encoder they reach (measured: JAX 3.16
     # nats, 4.53 after the head phase)
-    short = posterior_fit.DEFAULT_IMAGES.replace(max_steps=60, min_steps=60, eval_every=20)
+    short = posterior_fit.DEFAULT_IMAGES.replace(
+        max_steps=60, min_steps=60, eval_every=20, head_steps=0
+    )
     results = [
         evaluation.score_samples(z, images, 1.0, 2, seed=1, fit=fit, image_shape=SHAPE,
                                  backend=backend)  # fmt: skip
