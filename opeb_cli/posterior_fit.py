@@ -287,8 +287,8 @@ class PosteriorTrainer(Protocol):
         """Per-sample ``log q(u | x)`` in nats (float64) under the parameters ``params``."""
 
     def features(self, params: Any, x: np.ndarray) -> np.ndarray:
-        """Images only: the encoder's output under ``params`` for every row of ``x``, float32
-        ``[rows, features]``, what the MLP head reads."""
+        """Images only: the encoder's output under ``params`` for the rows of ``x`` (at most
+        :data:`ENCODE_CHUNK` of them), float32 ``[rows, features]``, what the MLP head reads."""
 
     def head_layers(self, params: Any) -> Layers:
         """The MLP head's layers of ``params`` as float32 NumPy ``(W, b)``."""
@@ -416,7 +416,7 @@ def fit(
     fitted = FittedPosterior(trainer, best, best_step, done, best_score)
     if head_steps == 0:
         return fitted
-    return refine_head(make_trainer, fitted, train, valid, rng, settings, report)
+    return refine_head(make_trainer, trainer, fitted, train, valid, rng, settings, report)
 
 
 def _descend(
@@ -471,8 +471,18 @@ def head_settings(settings: FitSettings) -> FitSettings:
     )
 
 
+def encode(trainer: PosteriorTrainer, params: Any, x: np.ndarray) -> np.ndarray:
+    """Every row of ``x`` through the encoder of ``params``, :data:`ENCODE_CHUNK` at a time."""
+    parts = [
+        trainer.features(params, x[start : start + ENCODE_CHUNK])
+        for start in range(0, len(x), ENCODE_CHUNK)
+    ]
+    return np.concatenate(parts).astype(np.float32)
+
+
 def refine_head(
     make_trainer: Any,
+    encoder: PosteriorTrainer,
     fitted: FittedPosterior,
     train: tuple[np.ndarray, np.ndarray],
     valid: tuple[np.ndarray, np.ndarray],
@@ -485,9 +495,9 @@ def refine_head(
     weights for ``settings.head_steps`` steps on those features (a head step costs a fraction
     of a full one, so many more fit in the same time). The best on validation is kept, starting
     from the kept parameters themselves, so it never scores them lower on validation. The
-    result scores an image through the frozen encoder, then the refined head."""
-    encoder: PosteriorTrainer = fitted.trainer  # type: ignore[assignment]
-    encoded = (encoder.features(fitted.params, train[0]), encoder.features(fitted.params, valid[0]))
+    result scores an image through the frozen encoder, then the refined head. ``encoder`` is
+    the first phase's trainer."""
+    encoded = (encode(encoder, fitted.params, train[0]), encode(encoder, fitted.params, valid[0]))
     phase = head_settings(settings)
     head = make_trainer(
         {"head": encoder.head_layers(fitted.params)}, (encoded[0], train[1]),
@@ -511,7 +521,7 @@ class FrozenEncoder:
         self._head = head
 
     def log_prob(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return self._head.log_prob(params, self._encoder.features(self._encoder_params, x), u)
+        return self._head.log_prob(params, encode(self._encoder, self._encoder_params, x), u)
 
 
 def truncation_weights(steps: int, settings: FitSettings = DEFAULT) -> np.ndarray:

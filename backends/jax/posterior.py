@@ -87,12 +87,7 @@ class JaxPosteriorTrainer:
     def features(self, params: Any, x: np.ndarray) -> np.ndarray:
         import jax.numpy as jnp
 
-        chunk = posterior_fit.ENCODE_CHUNK
-        parts = [
-            np.asarray(self._tools.features(params, jnp.asarray(x[start : start + chunk])))
-            for start in range(0, len(x), chunk)
-        ]
-        return np.concatenate(parts).astype(np.float32)
+        return np.asarray(self._tools.features(params, jnp.asarray(x)), dtype=np.float32)
 
     def head_layers(self, params: Any) -> posterior_fit.Layers:
         return [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in params["head"]]

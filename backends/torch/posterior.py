@@ -125,14 +125,11 @@ class TorchPosteriorTrainer:
         return log_q.numpy().astype(np.float64)
 
     def features(self, params: dict[str, Layers], x: np.ndarray) -> np.ndarray:
-        parts = []
         with torch.no_grad():
-            for start in range(0, len(x), posterior_fit.ENCODE_CHUNK):
-                rows = _tensor(x[start : start + posterior_fit.ENCODE_CHUNK])
-                parts.append(core.posterior_features(
-                    params, rows, self._image_shape, self._encoder, detach=torch.Tensor.detach
-                ).numpy())
-        return np.concatenate(parts).astype(np.float32)
+            features = core.posterior_features(
+                params, _tensor(x), self._image_shape, self._encoder, detach=torch.Tensor.detach
+            )
+        return features.numpy().astype(np.float32)
 
     def head_layers(self, params: dict[str, Layers]) -> posterior_fit.Layers:
         return [(w.detach().numpy().copy(), b.detach().numpy().copy()) for w, b in params["head"]]
