@@ -461,6 +461,21 @@ def inner_critic_features(vx: Array, vl: Array) -> Array:
     return xp.stack([xp.ones_like(vx), vx, vl, vx * vl], axis=-1)
 
 
+def critic_coordinate(
+    vx: Array, vl: Array, slope_i: Array, noise: float, side_noise: float
+) -> Array:
+    """A candidate's parameter ``theta~_i`` in its inner critic's coordinates, normalised and
+    centred on the current skillset: ``(theta~_i - f_lambda(s0, l)_i) / noise``.
+
+    The candidate is ``theta~ = f_lambda(s0, l~) + noise vx e_i`` with ``log l~ = log l +
+    side_noise vl``, so through the inner actor's slope its parameter moves with ``l~`` too:
+    ``vx + slope_i side_noise vl / noise``. In these absolute coordinates the critic is one
+    function of ``(l~, theta~_i)``, which its re-centring (:func:`recentre_inner_critic`), the
+    inner actor's objective and the outer critic's targets all assume.
+    """
+    return vx + slope_i * (side_noise / noise) * vl
+
+
 def recentre_inner_critic(kappa: Array, dx: Array, dl: Array) -> Array:
     """``kappa`` ``[..., 4]`` of the same function around a centre moved by ``(dx, dl)``
     (normalised units, per copy): ``Q_new(v) = Q_old(v + (dx, dl))`` exactly."""

@@ -31,8 +31,11 @@ class TrainingHooks(Protocol):
     def checkpoint(self, arrays: dict[str, np.ndarray], counters: dict[str, Any]) -> None:
         """Write ``run.ckpt`` from the learner's named arrays and counters."""
 
-    def quick_eval(self, arrays: dict[str, np.ndarray]) -> dict[str, float]:
-        """A quick independent ``I^V`` of the skillset in ``arrays`` on a small fresh sample."""
+    def quick_eval(
+        self, arrays: dict[str, np.ndarray], fit: str | None = None
+    ) -> dict[str, float]:
+        """A quick independent ``I^V`` of the skillset in ``arrays`` on a small fresh sample, by
+        the posterior fit ``fit`` (``None``: ``logging.quick_eval_fit``)."""
 
     def should_stop(self) -> bool:
         """True when the user asked training to stop (Ctrl-C) or the time budget ran out."""

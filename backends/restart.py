@@ -15,7 +15,9 @@ skill executed still counts, and the run still ends at its update budget).
 The check reads ``restart.metric``: the reward's ``log q`` of that update (``four-rooms``), or
 the nats of the quick evaluation made at that update (``quick_nats``; four-rooms-pick-place,
 whose stalled seeds have an ordinary ``log q``), or the side of the skill cube that the outer
-bandit has learnt (``skill_side``; qr-pick-place, whose short seed's cube shrank early). The
+bandit has learnt (``skill_side``; qr-pick-place, whose short seed's cube shrank early). A
+check on the quick nats by another fit than the quick checks' (``restart.fit``) makes its own
+evaluation at that update (:func:`own_evaluation_fit`). The
 decision and two counters kept in the checkpoint (``restarts``, ``restarted_at``) make a resumed
 run restart exactly where an uninterrupted one would; in a run of several processes process 0
 decides for all.
@@ -33,6 +35,7 @@ from opeb_cli.config import Config
 
 KEPT_PREFIXES = ("replay.", "reward.obs_mean", "reward.obs_std")  # what a restart keeps
 RESTART_COUNTERS = (("restarts", int), ("restarted_at", int))
+OWN_EVALUATION = "restart_quick_nats"  # the metrics key of a check's own quick evaluation
 METRIC_NAMES = {  # restart.metric: its name in a restart's message, and its unit
     "log_q": ("log q", " nats"),
     "quick_nats": ("quick nats", " nats"),
@@ -47,6 +50,29 @@ def restart_seed(seed: int, restarts: int) -> int:
     return int(np.random.SeedSequence([seed, restarts, 0x0EEB]).generate_state(1)[0])
 
 
+def is_check(config: Config, counters: dict[str, Any]) -> bool:
+    """Whether the update just counted in ``counters`` is a restart check: restarts on (an OPEB
+    run), some left, and ``restart.after`` updates since the start or the last restart."""
+    settings = config.restart
+    if settings.below is None or config.algo != "opeb":
+        return False
+    if int(counters.get("restarts", 0)) >= settings.max:
+        return False
+    return counters["updates"] - int(counters.get("restarted_at", 0)) == settings.after
+
+
+def own_evaluation_fit(config: Config, counters: dict[str, Any]) -> str | None:
+    """The posterior fit of the quick evaluation that this update's check makes itself, or
+    ``None``: the check makes one when it reads ``quick_nats`` by a fit (``restart.fit``) other
+    than the quick checks' (``logging.quick_eval_fit``); the loop records it as
+    :data:`OWN_EVALUATION`. So a threshold calibrated on one fit keeps it while ``quick_nats``
+    reads what ``opeb eval`` reads."""
+    fit = config.restart.fit
+    if config.restart.metric != "quick_nats" or fit in (None, config.logging.quick_eval_fit):
+        return None
+    return fit if is_check(config, counters) else None
+
+
 def restart_reason(
     config: Config, counters: dict[str, Any], metrics: dict[str, float]
 ) -> str | None:
@@ -54,17 +80,16 @@ def restart_reason(
     it should not (restarts off, none left, not the check's update, or ``restart.metric`` high
     enough in ``metrics``: that update's metrics with its quick evaluation's, if any)."""
     settings = config.restart
-    if settings.below is None or config.algo != "opeb":
+    if not is_check(config, counters):
         return None
     restarts = int(counters.get("restarts", 0))
-    if restarts >= settings.max:
-        return None
-    if counters["updates"] - int(counters.get("restarted_at", 0)) != settings.after:
-        return None
-    value = metrics.get(settings.metric)
+    own = own_evaluation_fit(config, counters)
+    value = metrics.get(OWN_EVALUATION if own is not None else settings.metric)
     if value is None or value >= settings.below:
         return None
     name, unit = METRIC_NAMES[settings.metric]
+    if own is not None:
+        name = f"{name} ({own} fit)"
     return (
         f"{name} {value:.2f} < restart.below {settings.below:g}{unit} at update "
         f"{counters['updates']}: policy, skill side and reward functions drawn afresh "

@@ -108,6 +108,10 @@ def run_seed_loop(
             record: dict[str, Any] = {}
             if done % log.quick_eval_every == 0:
                 record.update(seed_hooks.quick_eval(stack.arrays(position)))
+            own_fit = restart.own_evaluation_fit(config, counters)
+            if own_fit is not None:
+                own = seed_hooks.quick_eval(stack.arrays(position), own_fit)
+                record[restart.OWN_EVALUATION] = own["quick_nats"]
             reason = restart.restart_reason(config, counters, {**result, **record})
             if reason is not None:
                 _restart_member(stack, position, seeds[member], config)

@@ -484,6 +484,15 @@ class RestartConfig(_Section):
         250, ge=1, description="Updates after the start (or the last restart) of the check."
     )
     max: int = Field(2, ge=0, le=100, description="Restarts at most, in one run.")
+    fit: Literal["default", "short"] | None = Field(
+        None,
+        description=(
+            "With metric quick_nats: the posterior fit of the quick evaluation the check reads; "
+            "null: the quick checks' own (logging.quick_eval_fit). Another fit makes the check "
+            "evaluate at its update by that fit (logged as restart_quick_nats), so a threshold "
+            "calibrated on the short fit keeps it while quick_nats reads what opeb eval reads."
+        ),
+    )
     keep_replay: bool = Field(
         True,
         description=(
@@ -584,12 +593,14 @@ class Config(_Section):
         if (
             self.restart.below is not None
             and self.restart.metric == "quick_nats"
+            and self.restart.fit in (None, self.logging.quick_eval_fit)
             and self.restart.after % self.logging.quick_eval_every
         ):
             raise ValueError(
                 f"restart.metric quick_nats reads the quick evaluation, made every "
                 f"logging.quick_eval_every={self.logging.quick_eval_every} updates; "
-                f"restart.after={self.restart.after} must be a multiple of it"
+                f"restart.after={self.restart.after} must be a multiple of it (or restart.fit "
+                f"another fit than logging.quick_eval_fit, which the check makes itself)"
             )
         return self
 

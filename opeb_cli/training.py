@@ -273,7 +273,9 @@ class RunHooks:
             return "no checkpoint was written"
         return f"the last good checkpoint is {self.checkpoint_path} (update {self.written_updates})"
 
-    def quick_eval(self, arrays: dict[str, np.ndarray]) -> dict[str, float]:
+    def quick_eval(
+        self, arrays: dict[str, np.ndarray], fit: str | None = None
+    ) -> dict[str, float]:
         from opeb_cli import evaluation
         from opeb_cli.skillset import Skillset
 
@@ -283,7 +285,7 @@ class RunHooks:
             self.config.logging.quick_eval_samples,
             self.config.seed,
             backend=self.config.backend,
-            fit=self.config.logging.quick_eval_fit,
+            fit=fit or self.config.logging.quick_eval_fit,
         )
         return {"quick_nats": result.nats, "quick_stderr": result.stderr}
 
@@ -337,7 +339,9 @@ class FollowerHooks:
     def checkpoint(self, arrays: dict[str, np.ndarray], counters: dict[str, Any]) -> None:
         pass
 
-    def quick_eval(self, arrays: dict[str, np.ndarray]) -> dict[str, float]:
+    def quick_eval(
+        self, arrays: dict[str, np.ndarray], fit: str | None = None
+    ) -> dict[str, float]:
         return {}
 
     def should_stop(self) -> bool:

@@ -41,11 +41,12 @@ restart:
   after: 300
   max: 2
   keep_replay: false
+  # The restart's 4.8 nats were read by the Gaussian `short` fit on 14 seeds; opeb eval's default
+  # (truncated) fit reads higher, most where the object coordinates carry nothing, which is this
+  # stall, so the check evaluates by the fit it was calibrated on (docs/evaluation.md), and the
+  # quick checks (quick_nats) by opeb eval's default.
+  fit: short
 logging:
   log_every: 50
   quick_eval_every: 300
-  # The restart's 4.8 nats were read by the Gaussian `short` fit on 14 seeds; opeb eval's default
-  # (truncated) fit reads higher, most where the object coordinates carry nothing, which is this
-  # stall, so the check keeps the fit it was calibrated on (docs/evaluation.md).
-  quick_eval_fit: short
   checkpoint_every: 250

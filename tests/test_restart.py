@@ -44,7 +44,7 @@ class Hooks:
     def checkpoint(self, arrays: dict, counters: dict) -> None:
         self.saved = (dict(arrays), dict(counters))
 
-    def quick_eval(self, arrays: dict) -> dict:
+    def quick_eval(self, arrays: dict, fit: str | None = None) -> dict:
         return {}
 
     def should_stop(self) -> bool:
@@ -90,6 +90,54 @@ def test_the_decision_can_read_the_quick_evaluation():
     assert restart.restart_reason(config, {"updates": 250}, {"log_q": 1.0}) is None
     with pytest.raises(ValueError, match="must be a multiple of it"):
         _config("jax", "logging.quick_eval_every=100", *sets)
+
+
+def test_a_check_by_another_fit_reads_its_own_evaluation_only():
+    sets = ("restart.metric=quick_nats", "restart.below=4.8", "restart.after=300")
+    # the check's fit is not the quick checks': no multiple of quick_eval_every needed
+    config = _config("jax", "logging.quick_eval_every=100000", "restart.fit=short", *sets)
+    assert restart.own_evaluation_fit(config, {"updates": 300}) == "short"
+    assert restart.own_evaluation_fit(config, {"updates": 299}) is None
+    spent = {"updates": 900, "restarts": 2, "restarted_at": 600}
+    assert restart.own_evaluation_fit(config, spent) is None
+    # quick_nats (the default fit) high, the short fit's own evaluation low: restart
+    metrics = {"quick_nats": 6.0, restart.OWN_EVALUATION: 4.1}
+    reason = restart.restart_reason(config, {"updates": 300}, metrics)
+    assert reason is not None and reason.startswith("quick nats (short fit) 4.10 < ")
+    assert restart.restart_reason(config, {"updates": 300}, {"quick_nats": 4.1}) is None
+    same = _config("jax", "logging.quick_eval_every=300", "restart.fit=default", *sets)
+    assert restart.own_evaluation_fit(same, {"updates": 300}) is None
+    assert restart.restart_reason(same, {"updates": 300}, {"quick_nats": 4.1}) is not None
+
+
+def test_the_loop_makes_the_checks_own_evaluation_by_its_fit():
+    pytest.importorskip("jax")
+    sets = ("restart.metric=quick_nats", "restart.below=4.8", "restart.after=2")
+    config = _config(
+        "jax", "budget.updates=3", "logging.quick_eval_every=1", "restart.fit=short", *sets
+    )
+
+    class ByFit(Hooks):
+        def __init__(self) -> None:
+            super().__init__()
+            self.fits: list[str | None] = []
+
+        def quick_eval(self, arrays: dict, fit: str | None = None) -> dict:
+            self.fits.append(fit)
+            return {"quick_nats": 4.0 if fit == "short" else 7.0, "quick_stderr": 0.01}
+
+    hooks = ByFit()
+    counters = run_loop(_learner(config), config, hooks, resumed=False)
+    assert hooks.fits == [None, None, "short", None]  # updates 1, 2 (and its check), 3
+    assert counters["restarts"] == 1 and counters["restarted_at"] == 2
+    checked = hooks.rows[1]
+    assert checked["quick_nats"] == 7.0 and checked[restart.OWN_EVALUATION] == 4.0
+    assert "quick nats (short fit) 4.00" in checked["restart"]
+
+
+def test_the_four_rooms_pick_place_preset_checks_by_the_short_fit_and_logs_the_default():
+    config = resolve_config("four-rooms-pick-place", None, None, [], 0, "jax")
+    assert (config.restart.fit, config.logging.quick_eval_fit) == ("short", "default")
 
 
 def test_the_decision_can_read_the_skill_side():

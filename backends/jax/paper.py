@@ -133,7 +133,10 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
             latent_dim,
         )
         rewards = jax.lax.stop_gradient(rewards)
-        features = core.inner_critic_features(vx, vl)
+        slope_i = jnp.dot(jax.nn.one_hot(index, n_theta), lam["slope"])  # 0 for padding
+        features = core.inner_critic_features(
+            core.critic_coordinate(vx, vl, slope_i, sigma, sigma_l), vl
+        )
         kappa = core.nlms_step(kappa, features, rewards, pc.critic_lr)
         # The block's own least-squares slope in vx: the level and the l-terms cancel in it.
         slope = jnp.sum(vx * rewards) / jnp.sum(vx * vx)

@@ -138,7 +138,10 @@ class PaperCopyStep:
         kl_params, kl_opt = self.kl_step(params, kl_params, kl_opt, replay_a, replay_s_n,
                                          obs_stats, draws, cand)
         rewards = rewards.detach()
-        features = core.inner_critic_features(vx, vl)
+        slope_i = (onehot @ slope).unsqueeze(-1)  # each copy's own parameter's slope
+        features = core.inner_critic_features(
+            core.critic_coordinate(vx, vl, slope_i, self.noise, self.side_noise), vl
+        )
         kappa = batched_nlms(kappa, features, rewards, self.critic_lr)
         # The block's own least-squares slope in vx: the level and the l-terms cancel in it.
         slope_vx = torch.sum(vx * rewards, -1) / torch.sum(vx * vx, -1)
