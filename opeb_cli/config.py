@@ -355,6 +355,18 @@ class PaperConfig(_Section):
         description="f_lambda(l) = base + slope x (log l - log skill_side.initial); false keeps "
         "slope at 0 (a free theta that a change of l does not move).",
     )
+    copies: Literal["persistent", "rebuilt"] = Field(
+        "persistent",
+        description="persistent: each copy keeps its networks and Adam state across updates (the "
+        "paper); rebuilt: every update starts each copy afresh from the shared networks, with a "
+        "fresh Adam state (as per-parameter does; an ablation).",
+    )
+    outer_critic: bool = Field(
+        True,
+        description="true: the outer actor ascends Q_nu (the paper); false: it follows the inner "
+        "critics' mean slope in log l~ directly, a finite difference with no outer critic (an "
+        "ablation).",
+    )
 
 
 class VicConfig(_Section):

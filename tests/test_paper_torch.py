@@ -98,8 +98,13 @@ def jax_paper_draws(learner, key) -> dict:
 @pytest.fixture(scope="module")
 def jax_paper() -> tuple:
     """A JAX paper learner with two phases of replay (run in torch from its initial arrays)."""
-    jl = jax_learner.Learner(PAPER)
-    tl = torch_learner.Learner(PAPER)
+    return learner_with_replay(PAPER)
+
+
+def learner_with_replay(config: Config) -> tuple:
+    """A JAX learner of ``config`` with two phases of replay, and that state."""
+    jl = jax_learner.Learner(config)
+    tl = torch_learner.Learner(config)
     tl.state = State.from_arrays(jl.arrays())
     tl.interact()
     tl.interact()
@@ -143,6 +148,29 @@ def test_two_paper_updates_agree_with_jax(jax_paper) -> None:
     for name in SMALL:
         assert not np.array_equal(final[name], initial[name]), name
     jl.state = start
+
+
+@pytest.mark.parametrize("ablation", [{"copies": "rebuilt"}, {"outer_critic": False}])
+def test_the_ablations_agree_with_jax_and_do_what_they_say(ablation: dict) -> None:
+    paper = PAPER.paper.model_copy(update=ablation)
+    jl, start = learner_with_replay(PAPER.model_copy(update={"paper": paper}))
+    if "copies" in ablation:  # copies that differ from the shared networks before the update
+        start = {**start, "copies": jax.tree_util.tree_map(lambda x: x + 0.5, start["copies"])}
+    jl.state = start
+    state, estimator = torch_twin(jl)
+    key = jax.random.PRNGKey(31)
+    draws = jax_paper_draws(jl, key)
+    jl.state, jax_metrics = jl.update(jl.state, key)
+    assert_close_paper_metrics(jax_metrics, estimator.update(state, draws))
+    tp.assert_close_arrays(jl.arrays(), tp.full_arrays(state, estimator))
+    if "copies" in ablation:  # rebuilt: the copies before the update do not matter
+        updated = jl.arrays()["state.copies.posterior.0.weight"]
+        other = {**start, "copies": jax.tree_util.tree_map(lambda x: x - 0.5, start["copies"])}
+        again, _ = jl.update(other, key)
+        np.testing.assert_array_equal(np.asarray(again["copies"]["posterior"][0][0]), updated)
+    else:  # no outer critic: Q_nu is never fitted, yet l moves by the inner critics' slope
+        assert not np.any(jl.arrays()["state.nu"])
+        assert float(jax_metrics["grad_log_side"]) != 0.0
 
 
 def assert_close_paper_metrics(jax_metrics: dict, torch_metrics: dict) -> None:

@@ -190,6 +190,8 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
         step_keys = jax.random.split(key, pc.inner_steps)
         keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, n_theta))(step_keys), 0, 1)
         _, buffer, obs_stats = copy_inputs(problem, state)
+        if pc.copies == "rebuilt":  # the ablation: every update starts each copy afresh
+            state = {**state, **fresh_copies(state["nets"])}
         copies, copies_opt, kappa, metrics, reference = run_copies(
             sharding.pad_copies(state["copies"], n_padded),
             sharding.pad_copies(state["copies_opt"], n_padded),
@@ -285,9 +287,12 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
         outer_target = jnp.mean(inner_values(lam, kappa, theta_mid, log_side, log_side))
         g_side = jnp.zeros(())
         if learn_side:
-            nu, targets = outer_round(state, k_outer, lam, kappa, theta_mid)
-            outer_target = jnp.mean(targets)
-            g_side = nu[1] / sigma_l
+            if pc.outer_critic:
+                nu, targets = outer_round(state, k_outer, lam, kappa, theta_mid)
+                outer_target = jnp.mean(targets)
+                g_side = nu[1] / sigma_l
+            else:  # the ablation: the inner critics' mean slope in log l~, at theta_mid
+                g_side = jnp.mean(kappa[:, 2]) / sigma_l
             side_updates, side_state = side_opt.update(-g_side, side_state, log_side)
             new_log_side = jnp.clip(
                 log_side + side_updates,
@@ -339,20 +344,23 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
         }
         return new_state, metrics
 
-    def init_opt(nets, theta, log_side):
-        lam = {"base": theta, "slope": jnp.zeros_like(theta)}
+    def fresh_copies(nets):
+        """Every copy equal to the shared networks (without the encoder), Adam states fresh."""
         heads = copy_heads(nets)
         copies = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_theta, *x.shape)), heads)
         copies_opt = jax.vmap(
             lambda n: steps.init_reward_opt_state(copy_optimiser, copy_kl_optimiser, n)
         )(copies)
+        return {"copies": copies, "copies_opt": copies_opt}
+
+    def init_opt(nets, theta, log_side):
+        lam = {"base": theta, "slope": jnp.zeros_like(theta)}
         return {
             "reward_opt": steps.init_reward_opt_state(optimiser, kl_optimiser, nets),
             "lambda": lam,
             "policy_opt": policy_opt.init(lam),
             "side_opt": side_opt.init(log_side),
-            "copies": copies,
-            "copies_opt": copies_opt,
+            **fresh_copies(nets),
             "kappa": jnp.zeros((n_theta, core.INNER_CRITIC_FEATURES), jnp.float32),
             "nu": jnp.zeros((core.OUTER_CRITIC_FEATURES,), jnp.float32),
         }

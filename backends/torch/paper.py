@@ -224,13 +224,17 @@ class Paper:
         self.base, self.slope = state.theta.clone(), torch.zeros_like(state.theta)
         self.policy_opt = optim.init([self.base, self.slope], self.rule.rule)
         self.side_opt = optim.init([state.log_side])
+        self.fresh_copies(state)
+        self.kappa = torch.zeros(self.n_theta, core.INNER_CRITIC_FEATURES, device=self.device)
+        self.nu = torch.zeros(core.OUTER_CRITIC_FEATURES, device=self.device)
+
+    def fresh_copies(self, state: State) -> None:
+        """Every copy equal to the shared networks (without the encoder), Adam states fresh."""
         self.params = networks.stack_copies(networks.flatten(state.nets, self.names), self.n_theta)
         self.kl_params = networks.stack_copies(
             networks.flatten(state.nets, ("kl_critic",)), self.n_theta
         )
         self.copy_opt, self.copy_kl_opt = optim.init(self.params), optim.init(self.kl_params)
-        self.kappa = torch.zeros(self.n_theta, core.INNER_CRITIC_FEATURES, device=self.device)
-        self.nu = torch.zeros(core.OUTER_CRITIC_FEATURES, device=self.device)
 
     # --- the checkpoint's state.* arrays ------------------------------------------------------
 
@@ -348,6 +352,8 @@ class Paper:
         copies]`` and the own gradients ``[copies]``.
         """
         replay_s_n, obs_stats = copy_inputs(self.problem, state)
+        if self.pc.copies == "rebuilt":  # the ablation: every update starts each copy afresh
+            self.fresh_copies(state)
         rows = []
         for index in range(draws["u"].shape[0]):
             (self.params, self.kl_params, self.copy_opt, self.copy_kl_opt, self.kappa,
@@ -412,8 +418,11 @@ class Paper:
         )
         if not self.learn_side:
             return log_side, torch.zeros((), device=log_side.device), outer_target, 0.0
-        outer_target = torch.mean(self.outer_round(draws, theta_mid, log_side))
-        g_side = self.nu[1] / self.sigma_l
+        if self.pc.outer_critic:
+            outer_target = torch.mean(self.outer_round(draws, theta_mid, log_side))
+            g_side = self.nu[1] / self.sigma_l
+        else:  # the ablation: the inner critics' mean slope in log l~, at theta_mid
+            g_side = torch.mean(self.kappa[:, 2]) / self.sigma_l
         (new_log_side,), self.side_opt = optim.step(
             "adam", [log_side], [-g_side], self.side_opt, self.rule.side
         )
