@@ -150,12 +150,12 @@ def test_two_paper_updates_agree_with_jax(jax_paper) -> None:
     jl.state = start
 
 
-@pytest.mark.parametrize("ablation", [{"copies": "rebuilt"}, {"outer_critic": False}])
-def test_the_ablations_agree_with_jax_and_do_what_they_say(ablation: dict) -> None:
-    paper = PAPER.paper.model_copy(update=ablation)
+def test_the_ablations_agree_with_jax_and_do_what_they_say() -> None:
+    """``paper.copies: rebuilt`` and ``paper.outer_critic: false`` together (one compile)."""
+    paper = PAPER.paper.model_copy(update={"copies": "rebuilt", "outer_critic": False})
     jl, start = learner_with_replay(PAPER.model_copy(update={"paper": paper}))
-    if "copies" in ablation:  # copies that differ from the shared networks before the update
-        start = {**start, "copies": jax.tree_util.tree_map(lambda x: x + 0.5, start["copies"])}
+    # copies that differ from the shared networks before the update
+    start = {**start, "copies": jax.tree_util.tree_map(lambda x: x + 0.5, start["copies"])}
     jl.state = start
     state, estimator = torch_twin(jl)
     key = jax.random.PRNGKey(31)
@@ -163,14 +163,14 @@ def test_the_ablations_agree_with_jax_and_do_what_they_say(ablation: dict) -> No
     jl.state, jax_metrics = jl.update(jl.state, key)
     assert_close_paper_metrics(jax_metrics, estimator.update(state, draws))
     tp.assert_close_arrays(jl.arrays(), tp.full_arrays(state, estimator))
-    if "copies" in ablation:  # rebuilt: the copies before the update do not matter
-        updated = jl.arrays()["state.copies.posterior.0.weight"]
-        other = {**start, "copies": jax.tree_util.tree_map(lambda x: x - 0.5, start["copies"])}
-        again, _ = jl.update(other, key)
-        np.testing.assert_array_equal(np.asarray(again["copies"]["posterior"][0][0]), updated)
-    else:  # no outer critic: Q_nu is never fitted, yet l moves by the inner critics' slope
-        assert not np.any(jl.arrays()["state.nu"])
-        assert float(jax_metrics["grad_log_side"]) != 0.0
+    # rebuilt: the copies before the update do not matter
+    updated = jl.arrays()["state.copies.posterior.0.weight"]
+    other = {**start, "copies": jax.tree_util.tree_map(lambda x: x - 0.5, start["copies"])}
+    again, _ = jl.update(other, key)
+    np.testing.assert_array_equal(np.asarray(again["copies"]["posterior"][0][0]), updated)
+    # no outer critic: Q_nu is never fitted, yet l moves by the inner critics' slope
+    assert not np.any(jl.arrays()["state.nu"])
+    assert float(jax_metrics["grad_log_side"]) != 0.0
 
 
 def assert_close_paper_metrics(jax_metrics: dict, torch_metrics: dict) -> None:
