@@ -461,28 +461,22 @@ def inner_critic_features(vx: Array, vl: Array) -> Array:
     return xp.stack([xp.ones_like(vx), vx, vl, vx * vl], axis=-1)
 
 
-def critic_coordinate(
-    vx: Array, vl: Array, slope_i: Array, noise: float, side_noise: float
+def recentre_inner_critic(
+    kappa: Array, dx: Array, dl: Array, dx_per_vl: Array | float = 0.0
 ) -> Array:
-    """A candidate's parameter ``theta~_i`` in its inner critic's coordinates, normalised and
-    centred on the current skillset: ``(theta~_i - f_lambda(s0, l)_i) / noise``.
-
-    The candidate is ``theta~ = f_lambda(s0, l~) + noise vx e_i`` with ``log l~ = log l +
-    side_noise vl``, so through the inner actor's slope its parameter moves with ``l~`` too:
-    ``vx + slope_i side_noise vl / noise``. In these absolute coordinates the critic is one
-    function of ``(l~, theta~_i)``, which its re-centring (:func:`recentre_inner_critic`), the
-    inner actor's objective and the outer critic's targets all assume.
-    """
-    return vx + slope_i * (side_noise / noise) * vl
-
-
-def recentre_inner_critic(kappa: Array, dx: Array, dl: Array) -> Array:
     """``kappa`` ``[..., 4]`` of the same function around a centre moved by ``(dx, dl)``
-    (normalised units, per copy): ``Q_new(v) = Q_old(v + (dx, dl))`` exactly."""
+    (normalised units, per copy): ``Q_new(v) = Q_old(v + (dx, dl))`` exactly.
+
+    ``dx_per_vl`` is a shift of ``vx`` that grows with ``vl`` (``Q_new(vx, vl) = Q_old(vx + dx +
+    dx_per_vl vl, vl + dl)``): the critics' ``vx`` is a parameter's offset from the inner actor's
+    output at the candidate's own ``l~``, so a step of the actor's slope moves it by that much per
+    unit of ``vl``. Exact but for the resulting ``vl^2`` term, which a bilinear critic cannot hold
+    (in an antithetic block it is the same for every candidate)."""
     xp = array_namespace(kappa)
     k0, k1, k2, k3 = (kappa[..., j] for j in range(INNER_CRITIC_FEATURES))
     value = k0 + k1 * dx + k2 * dl + k3 * dx * dl
-    return xp.stack([value, k1 + k3 * dl, k2 + k3 * dx, k3], axis=-1)
+    slope_l = k2 + k3 * dx + (k1 + k3 * dl) * dx_per_vl
+    return xp.stack([value, k1 + k3 * dl, slope_l, k3], axis=-1)
 
 
 def outer_critic_features(vl: Array) -> Array:

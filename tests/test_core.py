@@ -503,37 +503,17 @@ def test_the_interval_mass_keeps_its_precision_in_both_tails():
     assert np.isfinite(grads)
 
 
-def test_a_candidates_critic_coordinate_is_its_offset_from_the_current_skillset():
-    rng = np.random.default_rng(4)
-    base, slope = rng.normal(size=7), rng.normal(size=7)
-    log_side, noise, side_noise, log_ref, i = 0.3, 0.05, 0.1, 0.0, 2
-    vx, vl = rng.normal(size=5), rng.normal(size=5)
-    # theta~ = f_lambda(l~) + noise vx e_i, as the paper estimator's copies draw them
-    theta_c = core.inner_actor(base, slope, (log_side + side_noise * vl)[:, None], log_ref)
-    theta_c[:, i] += noise * vx
-    centre = core.inner_actor(base, slope, log_side, log_ref)
-    expected = (theta_c[:, i] - centre[i]) / noise
-    got = core.critic_coordinate(vx, vl, slope[i], noise, side_noise)
-    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12)
-
-
-def test_the_inner_critic_recovers_a_reward_of_the_absolute_skillset_when_theta_follows_l():
-    """A reward linear in the absolute ``(theta_i, log l)`` plus their product, probed by
-    candidates whose ``theta`` follows ``l`` through a slope: fitted in the critic's coordinates,
-    the critic is that reward, and re-centring it moves it exactly; fitted on the raw noise
-    ``vx``, its slope in ``l`` is off by the slope's share."""
+def test_recentring_the_inner_critic_moves_it_exactly_but_for_the_square_it_cannot_hold():
     rng = np.random.default_rng(5)
-    noise, side_noise, slope_i = 0.05, 0.1, 0.4
-    truth = np.array([1.0, 0.7, -0.3, 0.2])  # [1, x, l, x l] in the critic's coordinates
-    vx, vl = rng.normal(size=400), rng.normal(size=400)
-    x = core.critic_coordinate(vx, vl, slope_i, noise, side_noise)
-    rewards = core.inner_critic_features(x, vl) @ truth
-    fitted = np.linalg.lstsq(core.inner_critic_features(x, vl), rewards, rcond=None)[0]
-    np.testing.assert_allclose(fitted, truth, atol=1e-9)
-    raw = np.linalg.lstsq(core.inner_critic_features(vx, vl), rewards, rcond=None)[0]
-    assert abs(raw[2] - truth[2]) > 0.5  # the raw fit credits l with theta's response to it
-    dx, dl = 0.6, -0.4
-    moved = core.recentre_inner_critic(truth, dx, dl)
-    probe = core.inner_critic_features(np.array([0.3]), np.array([1.2]))
-    shifted = core.inner_critic_features(np.array([0.3 + dx]), np.array([1.2 + dl]))
-    np.testing.assert_allclose(probe @ moved, shifted @ truth, rtol=1e-12)
+    kappa = rng.normal(size=(3, 4))
+    dx, dl, per_vl = rng.normal(size=3), 0.4, rng.normal(size=3)
+    vx, vl = rng.normal(size=3), rng.normal(size=3)
+    moved = core.recentre_inner_critic(kappa, dx, dl, per_vl)
+    new = np.sum(core.inner_critic_features(vx, vl) * moved, -1)
+    old = np.sum(core.inner_critic_features(vx + dx + per_vl * vl, vl + dl) * kappa, -1)
+    np.testing.assert_allclose(old - new, kappa[:, 3] * per_vl * vl**2, rtol=1e-10, atol=1e-12)
+    plain = core.recentre_inner_critic(kappa, dx, dl)
+    np.testing.assert_allclose(
+        np.sum(core.inner_critic_features(vx, vl) * plain, -1),
+        np.sum(core.inner_critic_features(vx + dx, vl + dl) * kappa, -1), rtol=1e-10,
+    )

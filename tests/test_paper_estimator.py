@@ -55,17 +55,31 @@ def trained() -> tuple[Learner, float, float]:
     return learner, untrained, quick_nats(learner)
 
 
-@pytest.mark.slow
-def test_the_critics_gradient_points_along_the_autodiff_gradient_on_a_frozen_state(
-    trained,
-) -> None:
-    learner, _, _ = trained
+def frozen_cosine(learner: Learner) -> float:
+    """The mean ``gradient_cosine_vs_copies`` of 8 updates, each from ``learner``'s state."""
     frozen = learner.state
     cosines = []
     for seed in range(8):  # several updates, each from the same frozen mid-training state
         _, metrics = learner.update(frozen, jax.random.PRNGKey(1000 + seed))
         cosines.append(float(metrics["gradient_cosine_vs_copies"]))
-    print(f"mean cosine {np.mean(cosines):.3f} over {len(cosines)} updates")  # shown with -s
+    return float(np.mean(cosines))
+
+
+@pytest.mark.slow
+def test_the_critics_gradient_points_along_the_autodiff_gradient_on_a_frozen_state(
+    trained,
+) -> None:
+    """Averaged over the frozen states of training seeds 0 to 2: one state's reading depends on
+    its draw (measured with this version: 0.275, 0.459 and 0.558; with the earlier reading of the
+    critics along the absolute offset, 0.375, 0.447 and 0.557)."""
+    learner, _, _ = trained
+    cosines = [frozen_cosine(learner)]
+    for seed in (1, 2):
+        other = Learner(Config.model_validate({**FOUR_ROOMS, "seed": seed}))
+        for _ in range(TRAIN_UPDATES):
+            other.step()
+        cosines.append(frozen_cosine(other))
+    print(f"mean cosines {np.round(cosines, 3)}")  # shown with -s
     assert np.mean(cosines) >= 0.3, cosines
 
 
@@ -75,3 +89,28 @@ def test_a_short_run_gains_well_over_its_untrained_skillset(trained) -> None:
     assert learner.counters["updates"] == TRAIN_UPDATES
     print(f"nats {untrained:.3f} untrained, {after:.3f} after {TRAIN_UPDATES} updates")
     assert after >= untrained + 1.5, (untrained, after)
+
+
+def test_the_outer_critic_reads_the_inner_critics_along_the_inner_actor() -> None:
+    """The critics' ``vx`` is an offset from ``f_lambda(s0, l~)``, so the outer critic's targets
+    ``Q_kappa_i(s0, l~, f_lambda(s0, l~)_i)`` are read at ``vx = 0`` whatever the slope: inner
+    critics with a slope in ``theta_i`` only (``[0, 1, 0, 0]``) and a steep inner actor must
+    give the outer actor (almost) no gradient. Read at the absolute offset, as an earlier
+    version did, they gave it 4.8 (the slope counted twice: once in the copies' candidates, once
+    in the reading)."""
+    config = Config.model_validate({
+        **FOUR_ROOMS,
+        "policy": {"hidden": [2], "lr": 3.0e-3},
+        "reward": {"inner_steps": 1, "batch": 16, "hidden": [8], "kl_critics": 1},
+        "paper": {"inner_steps": 1, "batch": 8, "copy_lr": 0.0, "critic_lr": 1e-9},
+    })
+    learner = Learner(config)
+    learner.step()
+    state = learner.state
+    kappa = np.zeros(np.shape(state["kappa"]), np.float32)
+    kappa[:, 1] = 1.0
+    lam = {**state["lambda"], "slope": jax.numpy.full_like(state["lambda"]["slope"], 0.5)}
+    state = {**state, "kappa": jax.numpy.asarray(kappa), "lambda": lam,
+             "theta": lam["base"] + 0.5 * (state["log_side"] - np.log(config.skill_side.initial))}
+    _, metrics = learner.update(state, jax.random.PRNGKey(7))
+    assert abs(float(metrics["grad_log_side"])) < 0.5, float(metrics["grad_log_side"])

@@ -20,9 +20,10 @@ updates):
 - ``nu`` ``[3]``: the outer critic ``Q_nu(s0, l~)``, a quadratic of the log side, trained toward
   the inner critics' value at ``f_lambda(s0, l~)``.
 
-The critics are stored in coordinates centred on the current skillset and re-centred exactly
-(:func:`backends.core.recentre_inner_critic`) whenever it moves, so each is one persistent function
-of the absolute ``(l~, theta~_i)``. Per update:
+The inner critics' ``vx`` is a candidate's offset from the inner actor's output at its own side,
+``(theta~_i - f_lambda(s0, l~)_i) / paper.noise``, and ``vl`` its log side's offset from the current
+one; they are re-centred (:func:`backends.core.recentre_inner_critic`) whenever the actors move,
+so each stays one persistent function. Per update:
 
 1. the shared reward functions take ``reward.inner_steps`` Eq.-7 steps (they give the autodiff
    reference gradient, the on-policy KL check and the checkpoint's ``reward.*``);
@@ -133,10 +134,7 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
             latent_dim,
         )
         rewards = jax.lax.stop_gradient(rewards)
-        slope_i = jnp.dot(jax.nn.one_hot(index, n_theta), lam["slope"])  # 0 for padding
-        features = core.inner_critic_features(
-            core.critic_coordinate(vx, vl, slope_i, sigma, sigma_l), vl
-        )
+        features = core.inner_critic_features(vx, vl)
         kappa = core.nlms_step(kappa, features, rewards, pc.critic_lr)
         # The block's own least-squares slope in vx: the level and the l-terms cancel in it.
         slope = jnp.sum(vx * rewards) / jnp.sum(vx * vx)
@@ -214,9 +212,10 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
         metrics = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[:n_theta], 0, 1), metrics)
         return state, metrics, reference[:n_theta]
 
-    def inner_values(lam, kappa, centre_theta, centre_log, log_side):
-        """``Q_kappa_i(s0, l, f_lambda(s0, l)_i)`` for every copy ``i`` ``[n_theta]``."""
-        vx = (f_lambda(lam, log_side) - centre_theta) / sigma
+    def inner_values(lam, kappa, centre_lam, centre_log, log_side):
+        """``Q_kappa_i(s0, l~, f_lambda(s0, l~)_i)`` for every copy ``i`` ``[n_theta]``, in the
+        critics' frame: the offset from the current inner actor's output at the same ``l~``."""
+        vx = (f_lambda(lam, log_side) - f_lambda(centre_lam, log_side)) / sigma
         vl = (log_side - centre_log) / sigma_l if learn_side else 0.0
         features = core.inner_critic_features(vx, jnp.broadcast_to(vl, vx.shape))
         return jnp.sum(features * kappa, axis=-1)
@@ -232,7 +231,7 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
             )["reward"]
         )(state["theta"])
 
-    def outer_round(state, key, lam, kappa, theta):
+    def outer_round(state, key, lam, kappa):
         """``Q_nu`` fitted toward the inner critics' mean value at ``f_lambda(s0, l~)``."""
         log_side = state["log_side"]
         draws = jnp.clip(
@@ -243,7 +242,7 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
             vl = jnp.concatenate([e, -e])
             targets = jax.vmap(
                 lambda v: jnp.mean(
-                    inner_values(lam, kappa, theta, log_side, log_side + sigma_l * v)
+                    inner_values(lam, kappa, lam, log_side, log_side + sigma_l * v)
                 )
             )(vl)
             nu = core.nlms_step(nu, core.outer_critic_features(vl), targets, pc.outer_critic_lr)
@@ -266,8 +265,10 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
         # Inner actor: ascend J(lambda), averaged over l and log l +- side noise.
         actor_sides = log_side + (sigma_l * jnp.asarray([-1.0, 0.0, 1.0]) if learn_side else 0.0)
 
+        centre = lam  # the critics' frame: the current inner actor
+
         def objective_j(lam_):
-            values = jax.vmap(lambda ls: inner_values(lam_, kappa, theta, log_side, ls))(
+            values = jax.vmap(lambda ls: inner_values(lam_, kappa, centre, log_side, ls))(
                 jnp.atleast_1d(actor_sides)
             )
             return jnp.mean(jnp.sum(values, axis=-1))
@@ -280,15 +281,16 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
         updates, policy_state = policy_opt.update(neg, state["policy_opt"], lam)
         lam = optax.apply_updates(lam, updates)
         theta_mid = f_lambda(lam, log_side)
-        kappa = core.recentre_inner_critic(kappa, (theta_mid - theta) / sigma, 0.0)
+        per_vl = (lam["slope"] - centre["slope"]) * (sigma_l / sigma)
+        kappa = core.recentre_inner_critic(kappa, (theta_mid - theta) / sigma, 0.0, per_vl)
 
         # Outer critic and actor.
         nu, side_state, new_log_side = state["nu"], state["side_opt"], log_side
-        outer_target = jnp.mean(inner_values(lam, kappa, theta_mid, log_side, log_side))
+        outer_target = jnp.mean(inner_values(lam, kappa, lam, log_side, log_side))
         g_side = jnp.zeros(())
         if learn_side:
             if pc.outer_critic:
-                nu, targets = outer_round(state, k_outer, lam, kappa, theta_mid)
+                nu, targets = outer_round(state, k_outer, lam, kappa)
                 outer_target = jnp.mean(targets)
                 g_side = nu[1] / sigma_l
             else:  # the ablation: the inner critics' mean slope in log l~, at theta_mid
@@ -304,7 +306,8 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
         else:
             dl = jnp.zeros(())
         new_theta = f_lambda(lam, new_log_side)
-        kappa = core.recentre_inner_critic(kappa, (new_theta - theta_mid) / sigma, dl)
+        # in the critics' frame a move of l alone moves only vl: theta follows f_lambda(l~)
+        kappa = core.recentre_inner_critic(kappa, 0.0, dl)
         new_state = {
             **state,
             "lambda": lam,

@@ -138,10 +138,7 @@ class PaperCopyStep:
         kl_params, kl_opt = self.kl_step(params, kl_params, kl_opt, replay_a, replay_s_n,
                                          obs_stats, draws, cand)
         rewards = rewards.detach()
-        slope_i = (onehot @ slope).unsqueeze(-1)  # each copy's own parameter's slope
-        features = core.inner_critic_features(
-            core.critic_coordinate(vx, vl, slope_i, self.noise, self.side_noise), vl
-        )
+        features = core.inner_critic_features(vx, vl)
         kappa = batched_nlms(kappa, features, rewards, self.critic_lr)
         # The block's own least-squares slope in vx: the level and the l-terms cancel in it.
         slope_vx = torch.sum(vx * rewards, -1) / torch.sum(vx * vx, -1)
@@ -370,11 +367,14 @@ class Paper:
         )
         return metrics, own
 
-    def inner_values(self, base, slope, kappa, centre_theta, centre_log, log_side):
-        """``Q_kappa_i(s0, l, f_lambda(s0, l)_i)`` for every copy ``i``: ``[..., n_theta]`` for
-        ``log_side`` ``[...]``."""
+    def inner_values(self, base, slope, kappa, centre_log, log_side):
+        """``Q_kappa_i(s0, l~, f_lambda(s0, l~)_i)`` for every copy ``i``: ``[..., n_theta]`` for
+        ``log_side`` ``[...]``, in the critics' frame: the offset from the current inner actor's
+        output (``self.base``, ``self.slope``) at the same ``l~``."""
         log_side = torch.as_tensor(log_side, device=kappa.device)
-        vx = (self.f_lambda(base, slope, log_side.unsqueeze(-1)) - centre_theta) / self.sigma
+        at = log_side.unsqueeze(-1)
+        centre = self.f_lambda(self.base, self.slope, at)
+        vx = (self.f_lambda(base, slope, at) - centre) / self.sigma
         if self.learn_side:
             vl = ((log_side - centre_log) / self.sigma_l).unsqueeze(-1).expand_as(vx)
         else:
@@ -390,19 +390,19 @@ class Paper:
             sides = log_side.reshape(1)
 
         def objective_j(base, slope):
-            values = self.inner_values(base, slope, self.kappa, theta, log_side, sides)
+            values = self.inner_values(base, slope, self.kappa, log_side, sides)
             return torch.mean(torch.sum(values, -1))
 
         return torch.func.grad(objective_j, argnums=(0, 1))(self.base, self.slope)
 
-    def outer_round(self, draws: torch.Tensor, theta_mid, log_side):
+    def outer_round(self, draws: torch.Tensor, log_side):
         """``Q_nu`` fitted toward the inner critics' mean value at ``f_lambda(s0, l~)``; returns
         the mean target of each step."""
         means = []
         for e in torch.clamp(draws, -EPS_CLIP, EPS_CLIP):
             vl = torch.cat([e, -e])
             values = self.inner_values(
-                self.base, self.slope, self.kappa, theta_mid, log_side, log_side + self.sigma_l * vl
+                self.base, self.slope, self.kappa, log_side, log_side + self.sigma_l * vl
             )
             targets = torch.mean(values, -1)
             self.nu = core.nlms_step(
@@ -411,15 +411,15 @@ class Paper:
             means.append(torch.mean(targets))
         return torch.stack(means)
 
-    def outer_step(self, draws: torch.Tensor, theta_mid, log_side):
+    def outer_step(self, draws: torch.Tensor, log_side):
         """The outer critic and actor: the new ``log l``, its gradient, the critic's target."""
         outer_target = torch.mean(
-            self.inner_values(self.base, self.slope, self.kappa, theta_mid, log_side, log_side)
+            self.inner_values(self.base, self.slope, self.kappa, log_side, log_side)
         )
         if not self.learn_side:
             return log_side, torch.zeros((), device=log_side.device), outer_target, 0.0
         if self.pc.outer_critic:
-            outer_target = torch.mean(self.outer_round(draws, theta_mid, log_side))
+            outer_target = torch.mean(self.outer_round(draws, log_side))
             g_side = self.nu[1] / self.sigma_l
         else:  # the ablation: the inner critics' mean slope in log l~, at theta_mid
             g_side = torch.mean(self.kappa[:, 2]) / self.sigma_l
@@ -442,19 +442,20 @@ class Paper:
         g_theta = g_base  # the estimate of dR/dtheta the inner actor follows
         if not self.pc.l_conditioned:
             g_slope = torch.zeros_like(g_slope)
+        old_slope = self.slope
         (self.base, self.slope), self.policy_opt = optim.step(
             self.rule.rule, [self.base, self.slope], [-g_base, -g_slope], self.policy_opt,
             self.rule.policy,
         )
         theta_mid = self.f_lambda(self.base, self.slope, log_side)
-        self.kappa = core.recentre_inner_critic(self.kappa, (theta_mid - theta) / self.sigma, 0.0)
-        new_log_side, g_side, outer_target, dl = self.outer_step(
-            draws["outer"], theta_mid, log_side
-        )
-        new_theta = self.f_lambda(self.base, self.slope, new_log_side)
+        per_vl = (self.slope - old_slope) * (self.sigma_l / self.sigma)
         self.kappa = core.recentre_inner_critic(
-            self.kappa, (new_theta - theta_mid) / self.sigma, dl
+            self.kappa, (theta_mid - theta) / self.sigma, 0.0, per_vl
         )
+        new_log_side, g_side, outer_target, dl = self.outer_step(draws["outer"], log_side)
+        new_theta = self.f_lambda(self.base, self.slope, new_log_side)
+        # in the critics' frame a move of l alone moves only vl: theta follows f_lambda(l~)
+        self.kappa = core.recentre_inner_critic(self.kappa, 0.0, dl)
         state.theta, state.log_side = new_theta, new_log_side
 
         slopes = copy_metrics["slope"]
