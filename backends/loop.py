@@ -104,11 +104,9 @@ def run_loop(
         record: dict[str, Any] = {}
         if done % log.quick_eval_every == 0:
             record.update(hooks.quick_eval(learner.arrays()))
-        own_fit = restart.own_evaluation_fit(config, learner.counters)
-        if own_fit is not None:
-            own = hooks.quick_eval(learner.arrays(), own_fit).get("quick_nats")
-            if own is not None:  # a process other than 0 evaluates nothing; 0 decides
-                record[restart.OWN_EVALUATION] = own
+        record.update(restart.check_evaluation(
+            config, learner.counters, lambda fit: hooks.quick_eval(learner.arrays(), fit)
+        ))
         reason = restart.restart_reason(config, learner.counters, {**metrics, **record})
         if agree is not None and config.restart.below is not None:
             restart_now = agree(reason is not None)  # process 0's decision, for every process

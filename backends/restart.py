@@ -73,6 +73,19 @@ def own_evaluation_fit(config: Config, counters: dict[str, Any]) -> str | None:
     return fit if is_check(config, counters) else None
 
 
+def check_evaluation(
+    config: Config, counters: dict[str, Any], quick_eval: Callable[[str], dict[str, float]]
+) -> dict[str, float]:
+    """The check's own evaluation (``{OWN_EVALUATION: nats}``) when this update's check makes
+    one (:func:`own_evaluation_fit`), by ``quick_eval(fit)`` (the hooks' quick evaluation of the
+    current skillset); else, or where that evaluates nothing (a process other than 0), ``{}``."""
+    fit = own_evaluation_fit(config, counters)
+    if fit is None:
+        return {}
+    nats = quick_eval(fit).get("quick_nats")
+    return {} if nats is None else {OWN_EVALUATION: nats}
+
+
 def restart_reason(
     config: Config, counters: dict[str, Any], metrics: dict[str, float]
 ) -> str | None:

@@ -108,10 +108,13 @@ def run_seed_loop(
             record: dict[str, Any] = {}
             if done % log.quick_eval_every == 0:
                 record.update(seed_hooks.quick_eval(stack.arrays(position)))
-            own_fit = restart.own_evaluation_fit(config, counters)
-            if own_fit is not None:
-                own = seed_hooks.quick_eval(stack.arrays(position), own_fit)
-                record[restart.OWN_EVALUATION] = own["quick_nats"]
+            record.update(restart.check_evaluation(  # calls quick_eval at once, if at all
+                config,
+                counters,
+                lambda fit, hooks_=seed_hooks, at=position: hooks_.quick_eval(
+                    stack.arrays(at), fit
+                ),
+            ))
             reason = restart.restart_reason(config, counters, {**result, **record})
             if reason is not None:
                 _restart_member(stack, position, seeds[member], config)
