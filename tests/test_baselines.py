@@ -134,6 +134,7 @@ def test_vic_checkpoint_decodes_through_its_posterior_and_gcrl_leaves_it_out(
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_rig_learns_a_vae_on_the_image_task(runner, tmp_path: Path) -> None:
     out = tmp_path / "rig"
     result = runner.invoke(app, train_args("gcrl", out, 2, env="qr-nav"))

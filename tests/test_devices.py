@@ -152,6 +152,7 @@ def test_devices_says_torch_ranks_do_not_split_the_paper_copies(
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_one_update_on_four_devices_equals_the_single_device_update(tmp_path: Path) -> None:
     pytest.importorskip("jax")
     import json

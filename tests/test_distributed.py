@@ -86,6 +86,7 @@ def assert_same_arrays(arrays: dict[str, np.ndarray], reference: dict[str, np.nd
             np.testing.assert_array_equal(arrays[name], value, err_msg=name)
 
 
+@pytest.mark.long
 def test_two_jax_processes_train_one_run(tmp_path: Path, short_fits) -> None:
     pytest.importorskip("jax")
     run = tmp_path / "run"

@@ -18,7 +18,9 @@ PENDULUM = "gym:Pendulum-v1?n=3&skill_dim=1"
 UPDATES, SKILLS = 3, 32
 
 
-@pytest.mark.parametrize("backend", [pytest.param("jax", marks=pytest.mark.slow), "torch"])
+@pytest.mark.parametrize(
+    "backend", [pytest.param("jax", marks=[pytest.mark.slow, pytest.mark.long]), "torch"]
+)
 def test_a_backend_trains_on_a_gymnasium_environment_and_counts_every_step(
     backend: str, runner, workdir, monkeypatch
 ) -> None:

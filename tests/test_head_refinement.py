@@ -105,7 +105,7 @@ def bright_pixel_images(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return z, images.reshape(n, -1)
 
 
-@pytest.mark.parametrize("backend", ["jax", "torch"])
+@pytest.mark.parametrize("backend", ["jax", pytest.param("torch", marks=pytest.mark.long)])
 def test_refining_the_head_raises_a_short_image_fit(backend: str) -> None:
     z, images = bright_pixel_images(2_000, seed=3)
     # 60 steps leave the head far from its best on the encoder they reach (measured: JAX 3.16

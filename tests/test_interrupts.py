@@ -114,6 +114,7 @@ def test_sigterm_checkpoints_at_the_update_reached_exits_143_and_resumes(
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_sigkill_at_a_random_point_then_resume_loses_at_most_one_interval(
     runner, tmp_path: Path, tiny_run: Path
 ) -> None:

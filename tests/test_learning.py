@@ -56,7 +56,9 @@ def test_learner_counts_every_skill_and_primitive_step():
     assert learner.counters["updates"] == 2
 
 
-@pytest.mark.parametrize("estimator", ["pathwise", "per-parameter"])
+@pytest.mark.parametrize(
+    "estimator", ["pathwise", pytest.param("per-parameter", marks=pytest.mark.long)]
+)
 def test_update_reports_the_reward_terms_and_the_honesty_checks(estimator):
     learner = Learner(smoke_config(estimator=estimator))
     metrics = learner.step()

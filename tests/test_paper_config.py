@@ -135,6 +135,7 @@ def test_the_paper_state_adds_the_bandits_and_the_persistent_copies() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_a_restored_paper_run_continues_exactly_and_its_checkpoint_is_within_bounds(
     tmp_path,
 ) -> None:
@@ -163,6 +164,7 @@ def test_a_restored_paper_run_continues_exactly_and_its_checkpoint_is_within_bou
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_two_updates_on_four_devices_equal_the_single_device_updates(tmp_path) -> None:
     """The copies axis (70 copies, padded to 72) split over four simulated CPU devices gives the
     single-device state, as ``tests/test_devices.py`` checks for ``per-parameter``.

@@ -46,20 +46,22 @@ def quick_nats(learner: Learner) -> float:
 
 
 @pytest.fixture(scope="module")
-def trained() -> tuple[Learner, float, float]:
-    """A four-rooms run of ``TRAIN_UPDATES`` updates: the learner and its nats before, after."""
+def trained() -> tuple[Learner, float, float, dict]:
+    """A four-rooms run of ``TRAIN_UPDATES`` updates: the learner, its nats before and after,
+    and its state halfway through."""
     learner = Learner(Config.model_validate(FOUR_ROOMS))
     untrained = quick_nats(learner)
-    for _ in range(TRAIN_UPDATES):
+    for update in range(1, TRAIN_UPDATES + 1):
         learner.step()
-    return learner, untrained, quick_nats(learner)
+        if update == TRAIN_UPDATES // 2:
+            halfway = learner.state
+    return learner, untrained, quick_nats(learner), halfway
 
 
-def frozen_cosine(learner: Learner) -> float:
-    """The mean ``gradient_cosine_vs_copies`` of 8 updates, each from ``learner``'s state."""
-    frozen = learner.state
+def frozen_cosine(learner: Learner, frozen: dict) -> float:
+    """The mean ``gradient_cosine_vs_copies`` of 8 updates, each from the ``frozen`` state."""
     cosines = []
-    for seed in range(8):  # several updates, each from the same frozen mid-training state
+    for seed in range(8):  # several updates, each from the same frozen state
         _, metrics = learner.update(frozen, jax.random.PRNGKey(1000 + seed))
         cosines.append(float(metrics["gradient_cosine_vs_copies"]))
     return float(np.mean(cosines))
@@ -69,23 +71,20 @@ def frozen_cosine(learner: Learner) -> float:
 def test_the_critics_gradient_points_along_the_autodiff_gradient_on_a_frozen_state(
     trained,
 ) -> None:
-    """Averaged over the frozen states of training seeds 0 to 2: one state's reading depends on
-    its draw (measured with this version: 0.275, 0.459 and 0.558; with the earlier reading of the
-    critics along the absolute offset, 0.375, 0.447 and 0.557)."""
-    learner, _, _ = trained
-    cosines = [frozen_cosine(learner)]
-    for seed in (1, 2):
-        other = Learner(Config.model_validate({**FOUR_ROOMS, "seed": seed}))
-        for _ in range(TRAIN_UPDATES):
-            other.step()
-        cosines.append(frozen_cosine(other))
+    """Averaged over two frozen states of the run, halfway (update 50) and at its end (update
+    100): the estimator's cosine falls as training goes on (measured on training seed 0 at
+    updates 25, 50, 75 and 100: 0.79, 0.68, 0.71, 0.28; seed 1: 0.62, 0.95, 0.65, 0.46), so the
+    end state alone rests on its draw. With the estimate's sign flipped (the inner actor
+    descending J) the two states read -0.98 and -0.89, and the run gains nothing."""
+    learner, _, _, halfway = trained
+    cosines = [frozen_cosine(learner, halfway), frozen_cosine(learner, learner.state)]
     print(f"mean cosines {np.round(cosines, 3)}")  # shown with -s
     assert np.mean(cosines) >= 0.3, cosines
 
 
 @pytest.mark.slow
 def test_a_short_run_gains_well_over_its_untrained_skillset(trained) -> None:
-    learner, untrained, after = trained
+    learner, untrained, after, _ = trained
     assert learner.counters["updates"] == TRAIN_UPDATES
     print(f"nats {untrained:.3f} untrained, {after:.3f} after {TRAIN_UPDATES} updates")
     assert after >= untrained + 1.5, (untrained, after)

@@ -150,6 +150,7 @@ def test_two_paper_updates_agree_with_jax(jax_paper) -> None:
     jl.state = start
 
 
+@pytest.mark.long
 def test_the_ablations_agree_with_jax_and_do_what_they_say() -> None:
     """``paper.copies: rebuilt`` and ``paper.outer_critic: false`` together (one compile)."""
     paper = PAPER.paper.model_copy(update={"copies": "rebuilt", "outer_critic": False})
@@ -200,6 +201,7 @@ def frozen_update(learner, arrays: dict, seed: int) -> dict:
     return estimator.update(state, estimator.draw(generator, state))
 
 
+@pytest.mark.long
 def test_the_torch_critics_gradient_points_along_the_autodiff_gradient() -> None:
     from test_paper_estimator import FOUR_ROOMS
 

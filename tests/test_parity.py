@@ -278,7 +278,9 @@ def test_pathwise_updates_agree_with_jax(jax_learners) -> None:
         assert not np.allclose(state.to_arrays()[name], initial[name], atol=1e-4), name
 
 
-@pytest.mark.parametrize("name", ["per-parameter", "per-parameter-image"])
+@pytest.mark.parametrize(
+    "name", ["per-parameter", pytest.param("per-parameter-image", marks=pytest.mark.long)]
+)
 def test_per_parameter_updates_agree_with_jax(jax_learners, name: str) -> None:
     # 71 copies (four-rooms; 55 on qr-nav, whose copies share the image encoder), 2 antithetic
     # pairs each, Adam fine-tuning of the copies, SGD on theta.

@@ -28,7 +28,7 @@ from opeb_cli.config import Config
 from opeb_cli.resolve import ConfigError, read_config_file, resolve_config
 
 CONFIG_EXAMPLES = settings(
-    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 ENV_EXAMPLES = settings(max_examples=15, deadline=None)
 

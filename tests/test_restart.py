@@ -199,6 +199,7 @@ def test_a_forced_restart_draws_a_fresh_skillset_and_keeps_what_was_measured(bac
     assert int(arrays["replay.size"]) == 3 * 64
 
 
+@pytest.mark.long
 def test_a_resumed_run_restarts_where_an_uninterrupted_one_does():
     pytest.importorskip("jax")
     config = _config("jax", "budget.updates=5", "restart.below=100", "restart.after=2")
@@ -232,6 +233,7 @@ def test_restart_counters_in_a_checkpoint_are_checked():
         restore_counters(counters, {**saved, "restarts": -1})
 
 
+@pytest.mark.long
 def test_the_seed_stack_restarts_each_seed_from_its_own_restart_seed():
     pytest.importorskip("jax")
     from backends.jax.learner import Learner
@@ -253,7 +255,7 @@ def test_the_seed_stack_restarts_each_seed_from_its_own_restart_seed():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("below", [None, 2.5])
+@pytest.mark.parametrize("below", [pytest.param(None, marks=pytest.mark.long), 2.5])
 def test_a_stalled_four_rooms_run_learns_only_when_restarted(below):
     pytest.importorskip("jax")
     from backends.jax.learner import Learner

@@ -50,6 +50,7 @@ QR_NAV_LEARNING_LOG_Q = 3.0  # stalled: 2.10 without the cure, 0.64 without the 
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_a_qr_nav_seed_that_stalls_without_the_remedy_learns_with_the_preset():
     config = resolve_config(None, "qr-nav", None, [], QR_NAV_STALLING_SEED, "jax")
     learner = Learner(config)

@@ -106,6 +106,7 @@ def test_vectorised_seeds_write_normal_run_folders_that_resume(runner, workdir, 
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_ctrl_c_stops_every_vectorised_seed_with_its_checkpoint(tmp_path) -> None:
     pytest.importorskip("jax")
     # The tiny run's own config (its vmapped step is then in the session's compilation cache),
