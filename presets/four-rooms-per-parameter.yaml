@@ -3,12 +3,14 @@
 # vmapped. Copies are warm-started from the shared reward functions at every update and
 # fine-tuned with a small Adam step (larger steps drown the finite differences in noise: see the
 # notes on the per-parameter estimator in docs/estimators.md).
-description: Four rooms, the paper's per-parameter estimator (490 copies), 28 minutes on 2 CPU cores.
+# The budget is in updates (483, what its earlier 1,680-s budget reached beside a paper run,
+# docs/results.md), so a loaded machine changes no result.
+description: Four rooms, the paper's per-parameter estimator (490 copies), 483 updates (about 28 minutes on 2 CPU cores beside another training).
 env: four-rooms
 estimator: per-parameter
 budget:
-  updates: 800
-  seconds: 1680
+  updates: 483
+  seconds: null
 interaction:
   skills_per_phase: 256
   replay_capacity: 4096

@@ -3,12 +3,14 @@
 # vmapped. Copies are warm-started from the shared reward functions at every update and
 # fine-tuned with a small Adam step (larger steps drown the finite differences in noise: see the
 # notes on the per-parameter estimator in docs/estimators.md).
-description: RGB QR code navigation, the paper's per-parameter estimator (426 copies), 19 minutes on 2 CPU cores.
+# The budget is in updates (336, what its earlier 1,140-s budget reached in the run of
+# docs/results.md, 1,128 s), so a loaded machine changes no result.
+description: RGB QR code navigation, the paper's per-parameter estimator (426 copies), 336 updates (about 19 minutes on 2 CPU cores beside another training).
 env: qr-nav
 estimator: per-parameter
 budget:
-  updates: 800
-  seconds: 1140
+  updates: 336
+  seconds: null
 interaction:
   skills_per_phase: 256
   replay_capacity: 4096

@@ -2,14 +2,17 @@
 # outputs theta, an outer actor f_psi for l, one persistent copy of the latent model,
 # abstraction, posterior and KL critic per policy parameter (655 of them) trained on its own
 # candidates (l~, theta~_i), inner critics Q_kappa_i(l~, theta~_i) and an outer critic Q_nu(l~).
-# See docs/algorithm.md, "The paper estimator". The budget is the per-parameter preset's; no
-# result of this preset has been measured yet.
-description: RGB QR code pick-and-place, the paper's nested bandits with 655 persistent copies (estimator paper), 28 minutes on 2 CPU cores.
+# See docs/algorithm.md, "The paper estimator". No result of this preset
+# has been measured yet.
+# The budget is in updates: 285, an estimate (not measured on this task) of what 1,680 s buy,
+# from the per-parameter preset's measured seconds per update times 1.29, the paper-to-per-parameter
+# cost ratio measured on four-rooms (483 against 374 updates in the same time).
+description: RGB QR code pick-and-place, the paper's nested bandits with 655 persistent copies (estimator paper), 285 updates (an estimated 28 minutes on 2 CPU cores).
 env: qr-pick-place
 estimator: paper
 budget:
-  updates: 800
-  seconds: 1680
+  updates: 285
+  seconds: null
 interaction:
   skills_per_phase: 256
   replay_capacity: 4096
