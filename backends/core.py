@@ -32,11 +32,13 @@ Array = Any
 MLPParams = Sequence[tuple[Array, Array]]
 
 
-def gaussian_log_prob(x: Array, mean: Array, log_std: Array) -> Array:
-    """Log-density of a diagonal Gaussian, summed over the last axis."""
+def gaussian_log_prob(x: Array, mean: Array, log_std: Array, summed: bool = True) -> Array:
+    """Log-density of a diagonal Gaussian, summed over the last axis (``summed=False``: each
+    coordinate's term, whose sum it is)."""
     xp = array_namespace(x, mean, log_std)
     z = (x - mean) * xp.exp(-log_std)
-    return xp.sum(-0.5 * z * z - log_std - 0.5 * LOG_2PI, axis=-1)
+    terms = -0.5 * z * z - log_std - 0.5 * LOG_2PI
+    return xp.sum(terms, axis=-1) if summed else terms
 
 
 def truncated_gaussian_log_prob(
@@ -46,9 +48,11 @@ def truncated_gaussian_log_prob(
     half_width: float,
     log_ndtr: Callable[[Array], Array],
     truncation: Array | float = 1.0,
+    summed: bool = True,
 ) -> Array:
     """Log-density of a diagonal Gaussian truncated to ``[-half_width, half_width]`` per axis
-    (renormalised there), summed over the last axis; ``x`` lies in the box.
+    (renormalised there), summed over the last axis (``summed=False``: per coordinate); ``x``
+    lies in the box.
 
     It is the Gaussian's log-density minus the log of its mass inside the box
     (:func:`box_log_mass`), so for the same ``mean`` and ``log_std`` it is never lower, and a
@@ -57,8 +61,8 @@ def truncated_gaussian_log_prob(
     does not offer. ``truncation`` weighs the mass term: 1 is the truncated density, 0 the plain
     Gaussian's (what a posterior fit's first steps descend).
     """
-    mass = box_log_mass(mean, log_std, half_width, log_ndtr)
-    return gaussian_log_prob(x, mean, log_std) - truncation * mass
+    mass = box_log_mass(mean, log_std, half_width, log_ndtr, summed)
+    return gaussian_log_prob(x, mean, log_std, summed) - truncation * mass
 
 
 def posterior_log_prob(
@@ -69,23 +73,34 @@ def posterior_log_prob(
     half_width: float,
     log_ndtr: Callable[[Array], Array],
     truncation: Array | float = 1.0,
+    summed: bool = True,
 ) -> Array:
     """The evaluation posterior's log-density of ``u`` by its family ``head``: ``gaussian``, or
-    ``truncated`` to the box (:func:`truncated_gaussian_log_prob`, with its ``truncation``)."""
+    ``truncated`` to the box (:func:`truncated_gaussian_log_prob`, with its ``truncation``);
+    ``summed=False`` gives each skill coordinate's term (the posterior is diagonal, so the
+    log-density is their sum)."""
     if head == "truncated":
-        return truncated_gaussian_log_prob(u, mean, log_std, half_width, log_ndtr, truncation)
-    return gaussian_log_prob(u, mean, log_std)
+        return truncated_gaussian_log_prob(
+            u, mean, log_std, half_width, log_ndtr, truncation, summed
+        )
+    return gaussian_log_prob(u, mean, log_std, summed)
 
 
 def box_log_mass(
-    mean: Array, log_std: Array, half_width: float, log_ndtr: Callable[[Array], Array]
+    mean: Array,
+    log_std: Array,
+    half_width: float,
+    log_ndtr: Callable[[Array], Array],
+    summed: bool = True,
 ) -> Array:
-    """Log of a diagonal Gaussian's mass inside ``[-half_width, half_width]^d`` (last axis)."""
+    """Log of a diagonal Gaussian's mass inside ``[-half_width, half_width]^d`` (last axis;
+    ``summed=False``: each coordinate's interval)."""
     xp = array_namespace(mean, log_std)
     inv_std = xp.exp(-log_std)
     low = (-half_width - mean) * inv_std
     high = (half_width - mean) * inv_std
-    return xp.sum(interval_log_mass(low, high, log_ndtr), axis=-1)
+    per_axis = interval_log_mass(low, high, log_ndtr)
+    return xp.sum(per_axis, axis=-1) if summed else per_axis
 
 
 def interval_log_mass(low: Array, high: Array, log_ndtr: Callable[[Array], Array]) -> Array:

@@ -74,8 +74,11 @@ class EvalResult:
     effective number of distinguishable skills, ``h_z = d log l`` and ``h_z_given_sn`` the
     estimate ``-mean log q(z | s_n)``. ``samples`` counts all executed skills (all splits).
     ``fit_steps`` is the number of steps the fit took, ``best_step`` the one whose parameters it
-    kept, ``fit`` its settings (:class:`opeb_cli.posterior_fit.FitSettings`). ``test_index`` and
-    ``test_log_q`` (per held-out sample) are kept for dumping.
+    kept, ``fit`` its settings (:class:`opeb_cli.posterior_fit.FitSettings`).
+    ``nats_per_coordinate`` splits ``nats`` by skill coordinate: the posterior is diagonal, so
+    ``nats`` is the sum over coordinates ``i`` of ``H(Z_i) + mean log q(z_i | s_n)``, and a
+    coordinate near 0 is one the final states say nothing of. ``test_index`` and ``test_log_q``
+    (per held-out sample) are kept for dumping.
     """
 
     nats: float
@@ -88,6 +91,7 @@ class EvalResult:
     fit_steps: int
     best_step: int
     fit: dict[str, Any] = field(default_factory=dict)
+    nats_per_coordinate: list[float] = field(default_factory=list)
     test_index: np.ndarray | None = field(default=None, repr=False)
     test_log_q: np.ndarray | None = field(default=None, repr=False)
 
@@ -257,9 +261,13 @@ def score_samples(
         progress("fit", fitted.steps, fitted.steps, detail)
     h_z = skill_dim * math.log(side)
     log_q = np.empty(len(test), np.float64)
+    # log q(z_i | s_n) + log l = log q(u_i | s_n): each coordinate's share of the nats
+    coordinate_sums = np.zeros(skill_dim, np.float64)
     for start in range(0, len(test), SCORE_CHUNK):
         rows = test[start : start + SCORE_CHUNK]
-        log_q[start : start + len(rows)] = fitted.log_prob(standardised(rows), u[rows]) - h_z
+        x_rows = standardised(rows)
+        log_q[start : start + len(rows)] = fitted.log_prob(x_rows, u[rows]) - h_z
+        coordinate_sums += fitted.log_prob_terms(x_rows, u[rows]).sum(axis=0)
         if progress is not None:
             progress("score", start + len(rows), len(test))
     per_sample = h_z + log_q
@@ -275,6 +283,7 @@ def score_samples(
         fit_steps=fitted.steps,
         best_step=fitted.best_step,
         fit=settings.summary(),
+        nats_per_coordinate=[float(v) for v in coordinate_sums / len(test)],
         test_index=test,
         test_log_q=log_q,
     )

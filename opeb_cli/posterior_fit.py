@@ -286,6 +286,10 @@ class PosteriorTrainer(Protocol):
     def log_prob(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Per-sample ``log q(u | x)`` in nats (float64) under the parameters ``params``."""
 
+    def log_prob_terms(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Per sample and skill coordinate ``[n, d]``, the terms whose sum is ``log q(u | x)``
+        (the posterior is diagonal), float64."""
+
     def features(self, params: Any, x: np.ndarray) -> np.ndarray:
         """Images only: the encoder's output under ``params`` for the rows of ``x`` (at most
         :data:`ENCODE_CHUNK` of them), float32 ``[rows, features]``, what the MLP head reads."""
@@ -299,6 +303,10 @@ class Scorer(Protocol):
 
     def log_prob(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Per-sample ``log q(u | x)`` in nats (float64) under the parameters ``params``."""
+
+    def log_prob_terms(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Per sample and skill coordinate ``[n, d]``, the terms whose sum is ``log q(u | x)``
+        (the posterior is diagonal), float64."""
 
 
 # The posterior models u = z / l, so each coordinate lies in [-1/2, 1/2]: the truncated head's box.
@@ -324,6 +332,10 @@ class FittedPosterior:
     def log_prob(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Per-sample ``log q(u | x)`` in nats."""
         return self.trainer.log_prob(self.params, x, u)
+
+    def log_prob_terms(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Per sample and skill coordinate, the terms of ``log q(u | x)`` (``[n, d]``)."""
+        return self.trainer.log_prob_terms(self.params, x, u)
 
 
 def initial_params(
@@ -522,6 +534,10 @@ class FrozenEncoder:
 
     def log_prob(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         return self._head.log_prob(params, encode(self._encoder, self._encoder_params, x), u)
+
+    def log_prob_terms(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        features = encode(self._encoder, self._encoder_params, x)
+        return self._head.log_prob_terms(params, features, u)
 
 
 def truncation_weights(steps: int, settings: FitSettings = DEFAULT) -> np.ndarray:

@@ -235,7 +235,8 @@ def test_eval_json_prints_exactly_one_object(runner, make_checkpoint, monkeypatc
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     assert set(report) == {
-        "nats", "stderr", "exp_nats", "h_z", "h_z_given_sn", "skills_executed",
+        "nats", "stderr", "exp_nats", "h_z", "h_z_given_sn", "nats_per_coordinate",
+        "skills_executed",
         "primitive_steps", "train_seconds", "backend", "eval_backend", "devices", "env", "seed",
         "samples", "checkpoint", "fit", "fit_steps", "best_step", "provenance",
     }

@@ -143,6 +143,9 @@ def test_eval_writes_the_fit_and_its_kept_step_and_a_line_per_phase(
     assert written["fit"] == report["fit"]
     assert (written["fit"]["name"], written["fit"]["max_steps"]) == ("default*", 200)
     assert written["fit"]["max_steps"] >= written["fit_steps"] >= written["best_step"] > 0
+    # each skill coordinate's share of the nats, which they sum to
+    assert len(written["nats_per_coordinate"]) == 2
+    assert sum(written["nats_per_coordinate"]) == pytest.approx(written["nats"], abs=1e-4)
     lines = result.stderr.strip().splitlines()
     assert [line.split(":")[0] for line in lines] == ["rollout", "fit", "score"], lines
     assert "300 skills executed" in lines[0]

@@ -84,6 +84,12 @@ class JaxPosteriorTrainer:
         log_q = self._tools.log_prob(params, jnp.asarray(x), jnp.asarray(u))
         return np.asarray(log_q, dtype=np.float64)
 
+    def log_prob_terms(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        import jax.numpy as jnp
+
+        terms = self._tools.log_prob_terms(params, jnp.asarray(x), jnp.asarray(u))
+        return np.asarray(terms, dtype=np.float64)
+
     def features(self, params: Any, x: np.ndarray) -> np.ndarray:
         import jax.numpy as jnp
 
@@ -102,17 +108,19 @@ def _log_prob(
     activation: str = "relu",
     head: str = "gaussian",
     truncation: Any = 1.0,
+    summed: bool = True,
 ) -> Any:
-    """Per-sample ``log q(u | x)`` of the posterior network; with the truncated head, the box's
-    log mass enters with the weight ``truncation`` (1: the truncated density, 0: the Gaussian's,
-    as the first steps of a fit descend)."""
+    """Per-sample ``log q(u | x)`` of the posterior network (``summed=False``: per skill
+    coordinate); with the truncated head, the box's log mass enters with the weight
+    ``truncation`` (1: the truncated density, 0: the Gaussian's, as the first steps of a fit
+    descend)."""
     import jax
     from jax.scipy.special import log_ndtr
 
     x = core.posterior_features(params, x, image_shape, encoder, detach=jax.lax.stop_gradient)
     mean, log_std = core.gaussian_head(core.mlp_apply(params["head"], x, activation))
     return core.posterior_log_prob(
-        u, mean, log_std, head, posterior_fit.SKILL_HALF_WIDTH, log_ndtr, truncation
+        u, mean, log_std, head, posterior_fit.SKILL_HALF_WIDTH, log_ndtr, truncation, summed
     )
 
 
@@ -170,6 +178,11 @@ class _FitTools:
             return _log_prob(params, x, u, image_shape, encoder, activation, head)
 
         self.log_prob = jax.jit(log_prob)
+        self.log_prob_terms = jax.jit(
+            lambda params, x, u: _log_prob(
+                params, x, u, image_shape, encoder, activation, head, summed=False
+            )
+        )
         self.features = jax.jit(
             lambda params, x: core.posterior_features(
                 params, x, image_shape, encoder, detach=jax.lax.stop_gradient

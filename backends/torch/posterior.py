@@ -124,6 +124,14 @@ class TorchPosteriorTrainer:
                               self._activation, self._head)
         return log_q.numpy().astype(np.float64)
 
+    def log_prob_terms(
+        self, params: dict[str, Layers], x: np.ndarray, u: np.ndarray
+    ) -> np.ndarray:
+        with torch.no_grad():
+            terms = _log_prob(params, _tensor(x), _tensor(u), self._image_shape, self._encoder,
+                              self._activation, self._head, summed=False)
+        return terms.numpy().astype(np.float64)
+
     def features(self, params: dict[str, Layers], x: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             features = core.posterior_features(
@@ -144,15 +152,17 @@ def _log_prob(
     activation: str = "relu",
     head: str = "gaussian",
     truncation: float = 1.0,
+    summed: bool = True,
 ) -> torch.Tensor:
-    """Per-sample ``log q(u | x)`` of the posterior network; with the truncated head, the box's
+    """Per-sample ``log q(u | x)`` of the posterior network (``summed=False``: per skill
+    coordinate); with the truncated head, the box's
     log mass enters with the weight ``truncation`` (0: the Gaussian's, as the first steps
     descend)."""
     x = core.posterior_features(params, x, image_shape, encoder, detach=torch.Tensor.detach)
     mean, log_std = core.gaussian_head(_mlp(params["head"], x, activation))
     return core.posterior_log_prob(
         u, mean, log_std, head, posterior_fit.SKILL_HALF_WIDTH, torch.special.log_ndtr,
-        truncation,
+        truncation, summed,
     )
 
 
