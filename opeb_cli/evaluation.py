@@ -261,13 +261,14 @@ def score_samples(
         progress("fit", fitted.steps, fitted.steps, detail)
     h_z = skill_dim * math.log(side)
     log_q = np.empty(len(test), np.float64)
-    # log q(z_i | s_n) + log l = log q(u_i | s_n): each coordinate's share of the nats
+    # log q(u | s_n) is the sum of its coordinates' terms log q(u_i | s_n) = log q(z_i | s_n)
+    # + log l: one pass gives both the nats and each coordinate's share of them
     coordinate_sums = np.zeros(skill_dim, np.float64)
     for start in range(0, len(test), SCORE_CHUNK):
         rows = test[start : start + SCORE_CHUNK]
-        x_rows = standardised(rows)
-        log_q[start : start + len(rows)] = fitted.log_prob(x_rows, u[rows]) - h_z
-        coordinate_sums += fitted.log_prob_terms(x_rows, u[rows]).sum(axis=0)
+        terms = fitted.log_prob_terms(standardised(rows), u[rows])
+        log_q[start : start + len(rows)] = terms.sum(axis=1) - h_z
+        coordinate_sums += terms.sum(axis=0)
         if progress is not None:
             progress("score", start + len(rows), len(test))
     per_sample = h_z + log_q
