@@ -11,7 +11,10 @@
 # against 6.25 and 3.79 (README). The abstraction reads, beside the pointwise encoder, a 3x3
 # keypoint encoder of 8 then 4 channels (reward.abstraction_keypoints): the pointwise one sees no
 # neighbourhood, so it sets the black object on the QR background apart poorly; seed 1 read
-# 7.197 nats with it against 5.620 without (docs/algorithm.md, "qr-pick-place").
+# 7.197 nats with it against 5.620 without (docs/algorithm.md, "qr-pick-place"). The policy's and
+# the skill side's step sizes stay constant (lr_final_fraction 1.0, against 0.1 in the other main
+# presets): the first grips join slowly, and with the steps decayed to a tenth seed 2 gripped first
+# in only 54% of its skills (6.034 nats against 7.345; docs/algorithm.md, "A constant step size").
 description: RGB QR code pick-and-place, pathwise gradient of the reward, 2,000 updates.
 env: qr-pick-place
 estimator: pathwise
@@ -25,7 +28,7 @@ policy:
   hidden: [32]
   init_scale: 1.0
   lr: 1.0e-3
-  lr_final_fraction: 0.1
+  lr_final_fraction: 1.0
   steps_per_update: 5
   batch: 256
 reward:
