@@ -1,10 +1,10 @@
 """The skillset's step-size schedule (``policy.lr_final_fraction``) in both backends, and the
 ``qr-pick-place`` preset's constant step.
 
-On ``qr-pick-place`` the first grips of a skillset join slowly, over hundreds of updates; with
-the step sizes decayed to a tenth by the last update, seed 2 joined them in only 54% of its skills
-and read 6.03 nats, with a constant step in all of them and 7.35 (``docs/algorithm.md``, "A
-constant step size joins the first grips"). A run long enough to show that costs most of an hour,
+On ``qr-pick-place`` the first grips of a skillset join slowly, over hundreds of updates. With
+the step sizes decayed to a tenth by the last update, seed 2 gripped first in only 54% of its
+skills and read 6.03 nats; with a constant step, in all of them, and 7.35 (``docs/algorithm.md``,
+"A constant step size joins the first grips"). A run long enough to show that costs most of an hour,
 so the preset's value is pinned here, beside the schedule it sets.
 """
 
@@ -47,7 +47,7 @@ def test_both_backends_decay_the_policy_step_to_the_same_final_fraction(fraction
         (total, final),
         (2 * total, final),
     ]:
-        # Past the budget (a resumed run given a longer one) the step stays final.
+        # Beyond its total number of steps the schedule stays at its final value.
         assert float(jax_schedule(step)) == pytest.approx(expected, rel=1e-6)
         assert float(torch_rule.policy(torch.tensor(float(step)))) == pytest.approx(
             expected, rel=1e-6
