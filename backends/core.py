@@ -281,19 +281,35 @@ def pixel_encoder_apply(
     image_shape: Sequence[int],
     activation: str = "relu",
     detach: Callable[[Array], Array] = _identity,
+    log_scale: Array | None = None,
 ) -> Array:
     """Flat images ``[batch, rows * cols * channels]`` to feature coordinates ``[batch, 2C]``.
 
     A pointwise convolutional encoder: the dense ``(W, b)`` layers act on every pixel's channels
     (1x1 convolutions, the activation after each), then :func:`spatial_soft_argmax` gives each
     output channel's expected position. It finds sprites told apart by colour on any background.
+    ``log_scale`` (``[C]``, optional) multiplies each map by ``exp(log_scale)`` first
+    (:func:`scale_maps`).
     """
     xp = array_namespace(x)
     rows, cols, channels = (int(n) for n in image_shape)
     h = xp.reshape(x, (x.shape[0], rows * cols, channels))
     for weight, bias in params:
         h = _activate(xp, h @ weight + bias, activation)
-    return spatial_soft_argmax(h, rows, cols, detach)
+    return spatial_soft_argmax(scale_maps(h, log_scale), rows, cols, detach)
+
+
+def scale_maps(maps: Array, log_scale: Array | None) -> Array:
+    """Each of the C maps ``[batch, pixels, C]`` times its learned ``exp(log_scale)``.
+
+    The same family of encoders (the last layer's weights and bias could carry the factor), but
+    a step of Adam now changes a map's sharpness by a factor, not by a fixed amount, so the
+    soft-argmax can sharpen onto a sprite in a few hundred steps instead of thousands
+    (``docs/evaluation.md``, "A learned scale of each map"). ``None``: the maps as they are.
+    """
+    if log_scale is None:
+        return maps
+    return maps * array_namespace(maps).exp(log_scale)
 
 
 def posterior_features(
@@ -306,14 +322,22 @@ def posterior_features(
     """The evaluation posterior's input: flat observations as they are; images through its
     encoder, ``pointwise`` (:func:`pixel_encoder_apply` of ``params["encoder"]``), ``keypoints``
     (:func:`keypoint_encoder_apply` of ``params["encoder"]``) or ``both`` side by side (the
-    pointwise ``params["encoder"]``, then the keypoints of ``params["keypoints"]``)."""
+    pointwise ``params["encoder"]``, then the keypoints of ``params["keypoints"]``). With
+    ``params["map_scales"]``, one pair ``(first, second)``, each encoder's maps are scaled by
+    its learned factors before the soft-argmax (``second`` is the keypoint encoder's of
+    ``both``; unused otherwise)."""
     if image_shape is None:
         return x
+    # the optional per-map log scales (:func:`scale_maps`): the first encoder's, then the
+    # keypoint encoder's of ``both``
+    first, second = params["map_scales"][0] if "map_scales" in params else (None, None)
     if encoder == "both":
-        return side_by_side_features(params["encoder"], params["keypoints"], x, image_shape, detach)
+        return side_by_side_features(
+            params["encoder"], params["keypoints"], x, image_shape, detach, (first, second)
+        )
     if encoder == "keypoints":
-        return keypoint_encoder_apply(params["encoder"], x, image_shape, detach)
-    return pixel_encoder_apply(params["encoder"], x, image_shape, detach=detach)
+        return keypoint_encoder_apply(params["encoder"], x, image_shape, detach, first)
+    return pixel_encoder_apply(params["encoder"], x, image_shape, detach=detach, log_scale=first)
 
 
 def side_by_side_features(
@@ -322,14 +346,18 @@ def side_by_side_features(
     x: Array,
     image_shape: Sequence[int],
     detach: Callable[[Array], Array] = _identity,
+    log_scales: tuple[Array | None, Array | None] = (None, None),
 ) -> Array:
     """Flat images to the pointwise encoder's coordinates, then (unless ``keypoints`` is None)
     the keypoint encoder's keypoints and peaks: what the evaluator's ``both`` posterior and the
-    training abstraction with ``reward.abstraction_keypoints`` read."""
-    features = pixel_encoder_apply(pointwise, x, image_shape, detach=detach)
+    training abstraction with ``reward.abstraction_keypoints`` read. ``log_scales``: each
+    encoder's per-map log scales (:func:`scale_maps`), or None."""
+    features = pixel_encoder_apply(
+        pointwise, x, image_shape, detach=detach, log_scale=log_scales[0]
+    )
     if keypoints is None:
         return features
-    extra = keypoint_encoder_apply(keypoints, x, image_shape, detach)
+    extra = keypoint_encoder_apply(keypoints, x, image_shape, detach, log_scales[1])
     return array_namespace(x).concat([features, extra], axis=-1)
 
 
@@ -352,14 +380,16 @@ def keypoint_encoder_apply(
     x: Array,
     image_shape: Sequence[int],
     detach: Callable[[Array], Array] = _identity,
+    log_scale: Array | None = None,
 ) -> Array:
     """Flat images ``[batch, rows * cols * channels]`` to keypoints and peaks ``[batch, 3K]``.
 
     Convolutions with zero ('same') padding, ReLU between them and none after the last: a layer
     whose weight is ``[3, 3, in, out]`` is a 3x3 convolution (a cross-correlation, as ``conv2d``
     computes), one whose weight is ``[in, out]`` a 1x1 convolution. The last layer's K maps go
-    to :func:`keypoint_features`. Unlike :func:`pixel_encoder_apply`, a 3x3 layer sees each
-    pixel's neighbours, so it can set a sprite apart from a background of similar colours.
+    to :func:`keypoint_features` (scaled by ``exp(log_scale)`` first, if given:
+    :func:`scale_maps`). Unlike :func:`pixel_encoder_apply`, a 3x3 layer sees each pixel's
+    neighbours, so it can set a sprite apart from a background of similar colours.
     """
     xp = array_namespace(x)
     rows, cols, channels = (int(n) for n in image_shape)
@@ -372,7 +402,7 @@ def keypoint_encoder_apply(
         if index < len(params) - 1:
             h = xp.maximum(h, 0.0)
     maps = xp.reshape(h, (h.shape[0], rows * cols, h.shape[-1]))
-    return keypoint_features(maps, rows, cols, detach)
+    return keypoint_features(scale_maps(maps, log_scale), rows, cols, detach)
 
 
 def _patches3x3(xp: Any, h: Array) -> Array:

@@ -101,6 +101,9 @@ class FitSettings:
     head_steps: int = 0
     head_learning_rate: float = 4e-3
     head_batch: int = 128
+    # images only: each encoder map, before its soft-argmax and peak, is multiplied by a learned
+    # factor exp(s), s starting at log(map_scale), so Adam sharpens a map by factors; 0: none
+    map_scale: float = 0.0
 
     def replace(self, **changes: Any) -> FitSettings:
         """A copy with ``changes``; the name gets a ``*`` when anything changed."""
@@ -171,7 +174,8 @@ DEFAULT = POLYAK.replace(
 # 4,000 steps of the head alone on the frozen encoder's features (about a fifth of a full step
 # each), take about a third of the legacy fit's time. The head phase read 0.11 and 0.26 nats
 # more on a qr-nav and a qr-pick-place checkpoint; the encoder is still not converged
-# (docs/evaluation.md): a 10,000-step joint fit reads more again.
+# (docs/evaluation.md): a 10,000-step joint fit reads more again. Each map's learned scale,
+# starting at 4, read 0.06 (qr-nav) and 0.1 to 0.8 (qr-pick-place) more in the same steps.
 DEFAULT_IMAGES = SHORT_IMAGES.replace(
     name="default",
     head="truncated",
@@ -183,6 +187,7 @@ DEFAULT_IMAGES = SHORT_IMAGES.replace(
     min_steps=2300,
     eval_every=250,
     head_steps=4000,
+    map_scale=4.0,
 )
 # the image default with 5,000 joint steps checked every 100 (then the same head phase)
 LONG_IMAGES = DEFAULT_IMAGES.replace(name="long", max_steps=5000, min_steps=3800, eval_every=100)
@@ -366,7 +371,18 @@ def initial_params(
         params["encoder"] = _encoder_layers(
             rng, image_shape[2], settings.encoder_channels, kernels
         )
+    if image_shape is not None and settings.map_scale > 0.0:
+        params["map_scales"] = [_map_scales(params, settings.map_scale)]
     return params
+
+
+def _map_scales(params: dict[str, Layers], scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """The per-map log scales of :func:`backends.core.scale_maps`, all ``log(scale)``: the
+    first encoder's, then the keypoint encoder's (of ``both``; a single encoder's pair holds
+    an unused copy of the first, so every entry of ``params`` stays a list of pairs)."""
+    first = np.full(params["encoder"][-1][1].shape, math.log(scale), np.float32)
+    second = params["keypoints"][-1][1] if "keypoints" in params else first
+    return first, np.full(second.shape, math.log(scale), np.float32)
 
 
 def _encoder_layers(

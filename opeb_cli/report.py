@@ -136,11 +136,23 @@ def ensure_trained(config: Config, run_dir: Path, console: Console) -> None:
 
 
 def is_default_fit(fit: dict[str, Any]) -> bool:
-    """Whether an ``eval.json``'s ``fit`` is the current default fit, setting for setting."""
+    """Whether an ``eval.json``'s ``fit`` is the current default fit, setting for setting.
+
+    A setting the record lacks (one added to the fits after it was written) counts at its
+    neutral value, the one that reproduces the fits from before it, so a flat evaluation stays
+    current when only the image fits gained a setting."""
+    import dataclasses
+
     from opeb_cli import posterior_fit
 
+    neutral = {
+        field.name: field.default
+        for field in dataclasses.fields(posterior_fit.FitSettings)
+        if field.default is not dataclasses.MISSING
+    }
+    completed = {**neutral, **fit}
     defaults = (posterior_fit.DEFAULT, posterior_fit.DEFAULT_IMAGES)
-    return any(fit == settings.summary() for settings in defaults)
+    return any(completed == settings.summary() for settings in defaults)
 
 
 def ensure_evaluated(run_dir: Path, samples: int, console: Console) -> dict[str, Any]:
