@@ -175,7 +175,8 @@ DEFAULT = POLYAK.replace(
 # each), take about a third of the legacy fit's time. The head phase read 0.11 and 0.26 nats
 # more on a qr-nav and a qr-pick-place checkpoint; the encoder is still not converged
 # (docs/evaluation.md): a 10,000-step joint fit reads more again. Each map's learned scale,
-# starting at 4, read 0.06 (qr-nav) and 0.1 to 0.8 (qr-pick-place) more in the same steps.
+# starting at 4, read 0.17 more on average over five qr-pick-place checkpoints (-0.27 to
+# +0.67 each) and 0.06 more on a qr-nav one, in the same steps.
 DEFAULT_IMAGES = SHORT_IMAGES.replace(
     name="default",
     head="truncated",
