@@ -30,7 +30,9 @@ from opeb_cli import posterior_fit
 from opeb_cli.posterior_fit import FitSettings
 
 ROLLOUT_CHUNK = 4096  # skills executed at once: bounds the rollout's memory, fixes the streams
-SCORE_CHUNK = 8192  # held-out samples scored at once
+# held-out samples scored at once: posterior_fit.ENCODE_CHUNK, so that scoring an image posterior
+# reuses the encoder compiled for its validation
+SCORE_CHUNK = posterior_fit.ENCODE_CHUNK
 SPLIT = (0.7, 0.1, 0.2)
 MIN_SAMPLES = 20  # the fewest the 70/10/20 split takes (14 / 2 / 4)
 STREAM_TAG = 0x0E7A1  # keeps the protocol's NumPy streams apart from any training generator

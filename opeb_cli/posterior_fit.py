@@ -317,8 +317,13 @@ class Scorer(Protocol):
 
 # The posterior models u = z / l, so each coordinate lies in [-1/2, 1/2]: the truncated head's box.
 SKILL_HALF_WIDTH = 0.5
-# Images encoded at a time when the head is refined on a frozen encoder (:func:`refine_head`).
+# Images encoded per call when the head is refined on a frozen encoder (:func:`refine_head`),
+# and held-out samples scored per call: one array shape for JAX to compile.
 ENCODE_CHUNK = 5000
+# Images the encoder holds at once within a call (validation, encoding, scoring): 40,000
+# qr-pick-place images encode about 2.6 times faster in blocks of 500 than of 5,000 on a 2-core
+# CPU (JAX), each block's maps staying in the cache.
+ENCODE_BLOCK = 500
 # The pointwise branch of the ``both`` encoder: the legacy encoder's channels.
 POINTWISE_CHANNELS = (16, 16)
 # The truncated head's starting log std: that of the uniform distribution on [-1/2, 1/2].

@@ -46,22 +46,26 @@ class JaxPosteriorTrainer:
         image_shape: tuple[int, int, int] | None,
         settings: FitSettings,
     ) -> None:
-        import jax.numpy as jnp
-
         self._ema = settings.ema > 0.0
         self._tools = _fit_tools(
             image_shape, settings.encoder, settings.weight_decay, self._ema, settings.activation,
             settings.head,
         )
-        self._params = {
-            name: [(jnp.asarray(w), jnp.asarray(b)) for w, b in layers]
-            for name, layers in params.items()
-        }
+        # an image posterior validates and scores by encoding the images (``features``, block
+        # by block), then the head alone: the same two compiled functions as the encoding and
+        # the validation of the head's own phase (no compilation of the whole network's density)
+        self._head_tools = None if image_shape is None else _fit_tools(
+            None, settings.encoder, settings.weight_decay, self._ema, settings.activation,
+            settings.head,
+        )
+        self._params = _on_device(
+            {name: [(w, b) for w, b in layers] for name, layers in params.items()}
+        )
         # the weights' average starts at the initial weights (``None`` without an average)
         self._average = self._params if self._ema else None
-        self._opt_state = self._tools.optimizer.init(self._params)
-        self._train = (jnp.asarray(train[0]), jnp.asarray(train[1]))
-        self._valid = (jnp.asarray(valid[0]), jnp.asarray(valid[1]))
+        self._opt_state = self._tools.init(self._params)
+        self._train = _on_device((train[0], train[1]))
+        self._valid = _on_device((valid[0], valid[1]))
 
     def run(
         self, indices: np.ndarray, rates: np.ndarray, decays: np.ndarray, truncation: np.ndarray
@@ -72,31 +76,42 @@ class JaxPosteriorTrainer:
         )
 
     def validation_score(self) -> float:
-        return float(self._tools.mean_log_prob(self.snapshot(), *self._valid))
+        tools, params, x = self._head_inputs(self.snapshot(), self._valid[0])
+        return float(tools.mean_log_prob(params, x, self._valid[1]))
 
     def snapshot(self) -> Any:
         # JAX arrays are immutable: later steps build new ones and leave these as they are.
         return self._average if self._ema else self._params
 
     def log_prob(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        import jax.numpy as jnp
-
-        log_q = self._tools.log_prob(params, jnp.asarray(x), jnp.asarray(u))
-        return np.asarray(log_q, dtype=np.float64)
+        tools, params, x = self._head_inputs(params, x)
+        return np.asarray(tools.log_prob(params, x, _on_device(u)), dtype=np.float64)
 
     def log_prob_terms(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        import jax.numpy as jnp
+        tools, params, x = self._head_inputs(params, x)
+        return np.asarray(tools.log_prob_terms(params, x, _on_device(u)), dtype=np.float64)
 
-        terms = self._tools.log_prob_terms(params, jnp.asarray(x), jnp.asarray(u))
-        return np.asarray(terms, dtype=np.float64)
+    def _head_inputs(self, params: Any, x: Any) -> tuple[_FitTools, Any, Any]:
+        """The tools, parameters and inputs that score ``x``: flat observations as they are;
+        images encoded block by block first, then scored by the head alone."""
+        if self._head_tools is None:
+            return self._tools, params, _on_device(x)
+        features = self._tools.features(params, _on_device(x))
+        return self._head_tools, {"head": params["head"]}, features
 
     def features(self, params: Any, x: np.ndarray) -> np.ndarray:
-        import jax.numpy as jnp
-
-        return np.asarray(self._tools.features(params, jnp.asarray(x)), dtype=np.float32)
+        return np.asarray(self._tools.features(params, _on_device(x)), dtype=np.float32)
 
     def head_layers(self, params: Any) -> posterior_fit.Layers:
         return [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in params["head"]]
+
+
+def _on_device(x: Any) -> Any:
+    """``x`` on the default device; ``device_put`` moves it without compiling anything
+    (``jnp.asarray`` compiles a small function for every new shape)."""
+    import jax
+
+    return jax.device_put(x)
 
 
 def _log_prob(
@@ -143,6 +158,7 @@ class _FitTools:
 
         # Adam's direction; the step size of each step comes with its minibatch.
         self.optimizer = optax.scale_by_adam()
+        self.init = jax.jit(self.optimizer.init)  # one compilation for the whole state
 
         def loss(params: Any, x: Any, u: Any, truncation: Any) -> Any:
             log_q = _log_prob(params, x, u, image_shape, encoder, activation, head, truncation)
@@ -183,11 +199,21 @@ class _FitTools:
                 params, x, u, image_shape, encoder, activation, head, summed=False
             )
         )
-        self.features = jax.jit(
-            lambda params, x: core.posterior_features(
-                params, x, image_shape, encoder, detach=jax.lax.stop_gradient
+        def features(params: Any, x: Any) -> Any:
+            # a block of images at a time (the rows padded to whole blocks): each block's maps
+            # stay in the CPU's cache, several times faster per image than one large batch
+            rows = x.shape[0]
+            blocks = -(-rows // posterior_fit.ENCODE_BLOCK)
+            padded = jnp.pad(x, ((0, blocks * posterior_fit.ENCODE_BLOCK - rows), (0, 0)))
+            encoded = jax.lax.map(
+                lambda block: core.posterior_features(
+                    params, block, image_shape, encoder, detach=jax.lax.stop_gradient
+                ),
+                jnp.reshape(padded, (blocks, posterior_fit.ENCODE_BLOCK, x.shape[1])),
             )
-        )
+            return jnp.reshape(encoded, (blocks * posterior_fit.ENCODE_BLOCK, -1))[:rows]
+
+        self.features = jax.jit(features)
         self.mean_log_prob = jax.jit(lambda params, x, u: jnp.mean(log_prob(params, x, u)))
 
 

@@ -96,9 +96,25 @@ class TorchPosteriorTrainer:
 
     def validation_score(self) -> float:
         with torch.no_grad():
-            log_q = _log_prob(self._current(), *self._valid, self._image_shape, self._encoder,
-                              self._activation, self._head)
+            params = self._current()
+            x = self._encoded(params, self._valid[0])
+            log_q = _log_prob(params, x, self._valid[1], None, self._encoder, self._activation,
+                              self._head)
             return float(torch.mean(log_q))
+
+    def _encoded(self, params: dict[str, Layers], x: torch.Tensor) -> torch.Tensor:
+        """The head's input: flat observations as they are; images through the encoder,
+        :data:`posterior_fit.ENCODE_BLOCK` at a time (faster per image than one large batch:
+        each block's maps stay in the CPU's cache)."""
+        if self._image_shape is None:
+            return x
+        blocks = [
+            core.posterior_features(
+                params, block, self._image_shape, self._encoder, detach=torch.Tensor.detach
+            )
+            for block in torch.split(x, posterior_fit.ENCODE_BLOCK)
+        ]
+        return torch.cat(blocks)
 
     def snapshot(self) -> dict[str, Layers]:
         if self._average is None:
@@ -120,24 +136,21 @@ class TorchPosteriorTrainer:
 
     def log_prob(self, params: dict[str, Layers], x: np.ndarray, u: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            log_q = _log_prob(params, _tensor(x), _tensor(u), self._image_shape, self._encoder,
-                              self._activation, self._head)
+            log_q = _log_prob(params, self._encoded(params, _tensor(x)), _tensor(u), None,
+                              self._encoder, self._activation, self._head)
         return log_q.numpy().astype(np.float64)
 
     def log_prob_terms(
         self, params: dict[str, Layers], x: np.ndarray, u: np.ndarray
     ) -> np.ndarray:
         with torch.no_grad():
-            terms = _log_prob(params, _tensor(x), _tensor(u), self._image_shape, self._encoder,
-                              self._activation, self._head, summed=False)
+            terms = _log_prob(params, self._encoded(params, _tensor(x)), _tensor(u), None,
+                              self._encoder, self._activation, self._head, summed=False)
         return terms.numpy().astype(np.float64)
 
     def features(self, params: dict[str, Layers], x: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            features = core.posterior_features(
-                params, _tensor(x), self._image_shape, self._encoder, detach=torch.Tensor.detach
-            )
-        return features.numpy().astype(np.float32)
+            return self._encoded(params, _tensor(x)).numpy().astype(np.float32)
 
     def head_layers(self, params: dict[str, Layers]) -> posterior_fit.Layers:
         return [(w.detach().numpy().copy(), b.detach().numpy().copy()) for w, b in params["head"]]
