@@ -7,7 +7,7 @@
 # The budget is in updates: 245, an estimate (not measured on this task) of what 1,680 s buy,
 # from the per-parameter preset's measured seconds per update times 1.29, the paper-to-per-parameter
 # cost ratio measured on four-rooms (483 against 374 updates in the same time).
-description: Four rooms pick-and-place, the paper's nested bandits with 783 persistent copies (estimator paper), 245 updates (an estimated 28 minutes on 2 CPU cores).
+description: Four rooms pick-and-place, the paper's nested bandits with 783 persistent copies (estimator paper), 245 updates (43 minutes on 2 CPU cores beside evaluation fits, measured once).
 env: four-rooms-pick-place
 estimator: paper
 budget:

@@ -7,7 +7,7 @@
 # The budget is in updates: 389, an estimate (not measured on this task) of what 1,680 s buy,
 # from the per-parameter preset's measured seconds per update times 1.29, the paper-to-per-parameter
 # cost ratio measured on four-rooms (483 against 374 updates in the same time).
-description: RGB QR code navigation, the paper's nested bandits with 426 persistent copies (estimator paper), 389 updates (an estimated 28 minutes on 2 CPU cores).
+description: RGB QR code navigation, the paper's nested bandits with 426 persistent copies (estimator paper), 389 updates (30 minutes on 2 CPU cores beside another training, measured once).
 env: qr-nav
 estimator: paper
 budget:

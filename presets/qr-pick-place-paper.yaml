@@ -7,7 +7,7 @@
 # The budget is in updates: 285, an estimate (not measured on this task) of what 1,680 s buy,
 # from the per-parameter preset's measured seconds per update times 1.29, the paper-to-per-parameter
 # cost ratio measured on four-rooms (483 against 374 updates in the same time).
-description: RGB QR code pick-and-place, the paper's nested bandits with 655 persistent copies (estimator paper), 285 updates (an estimated 28 minutes on 2 CPU cores).
+description: RGB QR code pick-and-place, the paper's nested bandits with 655 persistent copies (estimator paper), 285 updates (32 minutes on 2 CPU cores beside another training, measured once).
 env: qr-pick-place
 estimator: paper
 budget:
