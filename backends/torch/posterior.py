@@ -95,12 +95,16 @@ class TorchPosteriorTrainer:
                     torch._foreach_lerp_(self._average_leaves, self._leaves, 1.0 - decay)
 
     def validation_score(self) -> float:
+        return float(torch.mean(self._scored(self._current(), *self._valid)))
+
+    def _scored(
+        self, params: dict[str, Layers], x: torch.Tensor, u: torch.Tensor, summed: bool = True
+    ) -> torch.Tensor:
+        """``log q(u | x)`` without gradients (``summed=False``: per coordinate): the images
+        encoded block by block (:meth:`_encoded`), then the head alone."""
         with torch.no_grad():
-            params = self._current()
-            x = self._encoded(params, self._valid[0])
-            log_q = _log_prob(params, x, self._valid[1], None, self._encoder, self._activation,
-                              self._head)
-            return float(torch.mean(log_q))
+            return _log_prob(params, self._encoded(params, x), u, None, self._encoder,
+                             self._activation, self._head, summed=summed)
 
     def _encoded(self, params: dict[str, Layers], x: torch.Tensor) -> torch.Tensor:
         """The head's input: flat observations as they are; images through the encoder,
@@ -135,17 +139,12 @@ class TorchPosteriorTrainer:
         return self._params if self._average is None else self._average
 
     def log_prob(self, params: dict[str, Layers], x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            log_q = _log_prob(params, self._encoded(params, _tensor(x)), _tensor(u), None,
-                              self._encoder, self._activation, self._head)
-        return log_q.numpy().astype(np.float64)
+        return self._scored(params, _tensor(x), _tensor(u)).numpy().astype(np.float64)
 
     def log_prob_terms(
         self, params: dict[str, Layers], x: np.ndarray, u: np.ndarray
     ) -> np.ndarray:
-        with torch.no_grad():
-            terms = _log_prob(params, self._encoded(params, _tensor(x)), _tensor(u), None,
-                              self._encoder, self._activation, self._head, summed=False)
+        terms = self._scored(params, _tensor(x), _tensor(u), summed=False)
         return terms.numpy().astype(np.float64)
 
     def features(self, params: dict[str, Layers], x: np.ndarray) -> np.ndarray:
