@@ -5,6 +5,8 @@
 # notes on the per-parameter estimator in docs/estimators.md).
 # The budget is in updates (483, what its earlier 1,680-s budget reached beside a paper run,
 # docs/results.md), so a loaded machine changes no result.
+# Seeds 0 to 4 read 5.86 ± 0.36 nats by the default fit, worst 5.347 (docs/results.md, "Seeds 0
+# to 4 of `four-rooms-per-parameter`").
 description: Four rooms, the paper's per-parameter estimator (490 copies), 483 updates (about 28 minutes on 2 CPU cores beside another training).
 env: four-rooms
 estimator: per-parameter

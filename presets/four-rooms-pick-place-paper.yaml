@@ -2,11 +2,12 @@
 # outputs theta, an outer actor f_psi for l, one persistent copy of the latent model,
 # abstraction, posterior and KL critic per policy parameter (783 of them) trained on its own
 # candidates (l~, theta~_i), inner critics Q_kappa_i(l~, theta~_i) and an outer critic Q_nu(l~).
-# See docs/algorithm.md, "The paper estimator". No result of this preset
-# has been measured yet.
-# The budget is in updates: 245, an estimate (not measured on this task) of what 1,680 s buy,
-# from the per-parameter preset's measured seconds per update times 1.29, the paper-to-per-parameter
-# cost ratio measured on four-rooms (483 against 374 updates in the same time).
+# See docs/algorithm.md, "The paper estimator". Seed 0 read 4.246 nats by the default fit
+# (one seed; docs/results.md, "The other three tasks' `*-paper` presets").
+# The budget is in updates: 245, estimated before the task was measured as what
+# 1,680 s buy (the per-parameter preset's seconds per update times 1.29, the paper-to-
+# per-parameter cost ratio on four-rooms: 483 against 374 updates in the same time);
+# seed 0 then took 2,586 s.
 description: Four rooms pick-and-place, the paper's nested bandits with 783 persistent copies (estimator paper), 245 updates (43 minutes on 2 CPU cores beside evaluation fits, measured once).
 env: four-rooms-pick-place
 estimator: paper

@@ -2,11 +2,12 @@
 # outputs theta, an outer actor f_psi for l, one persistent copy of the latent model,
 # abstraction, posterior and KL critic per policy parameter (426 of them) trained on its own
 # candidates (l~, theta~_i), inner critics Q_kappa_i(l~, theta~_i) and an outer critic Q_nu(l~).
-# See docs/algorithm.md, "The paper estimator". No result of this preset
-# has been measured yet.
-# The budget is in updates: 389, an estimate (not measured on this task) of what 1,680 s buy,
-# from the per-parameter preset's measured seconds per update times 1.29, the paper-to-per-parameter
-# cost ratio measured on four-rooms (483 against 374 updates in the same time).
+# See docs/algorithm.md, "The paper estimator". Seeds 0 to 4 read 5.57 ± 0.40 nats by the
+# default fit, worst 5.005 (docs/results.md, "Seeds 0 to 4 of `qr-nav-paper`").
+# The budget is in updates: 389, estimated before the task was measured as what
+# 1,680 s buy (the per-parameter preset's seconds per update times 1.29, the paper-to-
+# per-parameter cost ratio on four-rooms: 483 against 374 updates in the same time);
+# seed 0 then took 1,813 s.
 description: RGB QR code navigation, the paper's nested bandits with 426 persistent copies (estimator paper), 389 updates (30 minutes on 2 CPU cores beside another training, measured once).
 env: qr-nav
 estimator: paper

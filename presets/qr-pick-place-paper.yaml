@@ -2,11 +2,12 @@
 # outputs theta, an outer actor f_psi for l, one persistent copy of the latent model,
 # abstraction, posterior and KL critic per policy parameter (655 of them) trained on its own
 # candidates (l~, theta~_i), inner critics Q_kappa_i(l~, theta~_i) and an outer critic Q_nu(l~).
-# See docs/algorithm.md, "The paper estimator". No result of this preset
-# has been measured yet.
-# The budget is in updates: 285, an estimate (not measured on this task) of what 1,680 s buy,
-# from the per-parameter preset's measured seconds per update times 1.29, the paper-to-per-parameter
-# cost ratio measured on four-rooms (483 against 374 updates in the same time).
+# See docs/algorithm.md, "The paper estimator". Seed 0 read 5.276 nats by the default fit
+# (one seed; docs/results.md, "The other three tasks' `*-paper` presets").
+# The budget is in updates: 285, estimated before the task was measured as what
+# 1,680 s buy (the per-parameter preset's seconds per update times 1.29, the paper-to-
+# per-parameter cost ratio on four-rooms: 483 against 374 updates in the same time);
+# seed 0 then took 1,933 s.
 description: RGB QR code pick-and-place, the paper's nested bandits with 655 persistent copies (estimator paper), 285 updates (32 minutes on 2 CPU cores beside another training, measured once).
 env: qr-pick-place
 estimator: paper
