@@ -8,7 +8,7 @@
 # 1,680 s buy (the per-parameter preset's seconds per update times 1.29, the paper-to-
 # per-parameter cost ratio on four-rooms: 483 against 374 updates in the same time);
 # seed 0 then took 1,813 s.
-description: RGB QR code navigation, the paper's nested bandits with 426 persistent copies (estimator paper), 389 updates (30 minutes on 2 CPU cores beside another training, measured once).
+description: RGB QR code navigation, the paper's nested bandits with 426 persistent copies (estimator paper), 389 updates (14 to 30 minutes on 2 CPU cores, five seeds measured).
 env: qr-nav
 estimator: paper
 budget:
