@@ -4,6 +4,9 @@
 # candidates (l~, theta~_i), inner critics Q_kappa_i(l~, theta~_i) and an outer critic Q_nu(l~).
 # See docs/algorithm.md, "The paper estimator". Seed 0 read 4.246 nats by the default fit
 # (one seed; docs/results.md, "The other three tasks' `*-paper` presets").
+# The four-rooms-pick-place preset's recipe (skill_side.initial 3, policy.init_scale 1, a
+# KL warm-up) lowered seed 0 to 3.537 (docs/results.md, "`four-rooms-pick-place`: the pathwise
+# recipe does not carry over"), so it is not here.
 # The budget is in updates: 245, estimated before the task was measured as what
 # 1,680 s buy (the per-parameter preset's seconds per update times 1.29, the paper-to-
 # per-parameter cost ratio on four-rooms: 483 against 374 updates in the same time);

@@ -5,6 +5,9 @@
 # notes on the per-parameter estimator in docs/estimators.md).
 # The budget is in updates (212, what its earlier 1,140-s budget reached in the run of
 # docs/results.md, 1,130 s), so a loaded machine changes no result.
+# Neither the four-rooms-pick-place preset's recipe (seed 0: 3.745) nor a 600-update schedule
+# (seed 0 peaked by update 100, then lost 1.4 nats by 400) helped (docs/results.md,
+# "`four-rooms-pick-place`: the pathwise recipe does not carry over").
 description: Four rooms pick-and-place, the paper's per-parameter estimator (783 copies), 212 updates (about 19 minutes on 2 CPU cores beside another training).
 env: four-rooms-pick-place
 estimator: per-parameter
