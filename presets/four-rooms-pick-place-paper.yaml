@@ -2,8 +2,9 @@
 # outputs theta, an outer actor f_psi for l, one persistent copy of the latent model,
 # abstraction, posterior and KL critic per policy parameter (783 of them) trained on its own
 # candidates (l~, theta~_i), inner critics Q_kappa_i(l~, theta~_i) and an outer critic Q_nu(l~).
-# See docs/algorithm.md, "The paper estimator". Seed 0 read 4.246 nats by the default fit
-# (one seed; docs/results.md, "The other three tasks' `*-paper` presets").
+# See docs/algorithm.md, "The paper estimator". Seeds 0 / 1 / 2 read 4.246 / 4.208 / 5.465 nats
+# by the default fit, 4.64 ± 0.72, below the per-parameter preset's 5.77 ± 1.81 on every seed
+# (docs/results.md, "`four-rooms-pick-place`, training seeds 0 to 2 side by side").
 # The four-rooms-pick-place preset's recipe (skill_side.initial 3, policy.init_scale 1, a
 # KL warm-up) lowered seed 0 to 3.537 (docs/results.md, "`four-rooms-pick-place`: the pathwise
 # recipe does not carry over"), so it is not here.
@@ -11,7 +12,7 @@
 # 1,680 s buy (the per-parameter preset's seconds per update times 1.29, the paper-to-
 # per-parameter cost ratio on four-rooms: 483 against 374 updates in the same time);
 # seed 0 then took 2,586 s.
-description: Four rooms pick-and-place, the paper's nested bandits with 783 persistent copies (estimator paper), 245 updates (43 minutes on 2 CPU cores beside evaluation fits, measured once).
+description: Four rooms pick-and-place, the paper's nested bandits with 783 persistent copies (estimator paper), 245 updates (24 minutes on 2 CPU cores beside another training, 43 beside evaluation fits).
 env: four-rooms-pick-place
 estimator: paper
 budget:
