@@ -2,8 +2,8 @@
 # outputs theta, an outer actor f_psi for l, one persistent copy of the latent model,
 # abstraction, posterior and KL critic per policy parameter (783 of them) trained on its own
 # candidates (l~, theta~_i), inner critics Q_kappa_i(l~, theta~_i) and an outer critic Q_nu(l~).
-# See docs/algorithm.md, "The paper estimator". Seeds 0 / 1 / 2 read 4.246 / 4.208 / 5.465 nats
-# by the default fit, 4.64 ± 0.72, below the per-parameter preset on each of them (5.77 ± 1.81)
+# See docs/algorithm.md, "The paper estimator". Seeds 0-4 read 4.246 / 4.208 / 5.465 / 5.666 /
+# 2.910 nats by the default fit, 4.50 ± 1.11, below the per-parameter preset on each (5.34 ± 1.67)
 # (docs/results.md, "`four-rooms-pick-place`, training seeds side by side").
 # The four-rooms-pick-place preset's recipe (skill_side.initial 3, policy.init_scale 1, a
 # KL warm-up) lowered seed 0 to 3.537 (docs/results.md, "`four-rooms-pick-place`: the pathwise
