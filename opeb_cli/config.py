@@ -154,6 +154,15 @@ class PolicyConfig(_Section):
     optimizer: Literal["adam", "sgd"] = Field(
         "adam", description="Update rule of the inner actor on theta."
     )
+    adam_beta1: float = Field(
+        0.9,
+        ge=0,
+        lt=1,
+        description=(
+            "Decay of Adam's first moment on theta (optimizer: adam): closer to 1 averages the "
+            "gradient estimate over more steps before Adam scales it (docs/estimators.md)."
+        ),
+    )
     steps_per_update: int = Field(
         5,
         ge=1,

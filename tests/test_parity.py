@@ -177,9 +177,11 @@ def jax_per_parameter_draws(learner, key, n_copies: int) -> dict:
 # --- the comparison ------------------------------------------------------------------------
 
 
-# Both with the replay KL's warm-up in Eq. 7 (its weight ramps over the updates compared).
+# Both with the replay KL's warm-up in Eq. 7 (its weight ramps over the updates compared);
+# pathwise's Adam on theta with a first-moment decay other than its default.
 PATHWISE = with_section(
-    tiny_config(), "reward", kl_estimator="one-sample", kl_warmup_steps=12, kl_warmup_start=0.2
+    with_section(tiny_config(), "policy", adam_beta1=0.8),
+    "reward", kl_estimator="one-sample", kl_warmup_steps=12, kl_warmup_start=0.2,
 )
 PER_PARAMETER = with_section(
     with_section(tiny_config(estimator="per-parameter"), "policy", optimizer="sgd"),

@@ -52,7 +52,7 @@ def make_update(problem, config: Config):
     optimiser = optax.adam(config.reward.lr)
     kl_optimiser = optax.adam(config.reward.kl_critic_lr)
     rounds = min(config.policy.steps_per_update, config.reward.inner_steps)
-    policy_opt = optax.adam(decaying(config, config.policy.lr, rounds))
+    policy_opt = optax.adam(decaying(config, config.policy.lr, rounds), b1=config.policy.adam_beta1)
     side_opt = optax.adam(decaying(config, config.skill_side.lr, rounds))
     every = max(1, config.reward.inner_steps // rounds)
     reward_round = steps.make_reward_round(problem, config, optimiser, kl_optimiser, every)

@@ -44,7 +44,7 @@ def _policy_optimiser(config: Config) -> optax.GradientTransformation:
     lr = decaying(config, config.policy.lr, 1)
     if config.policy.optimizer == "sgd":
         return optax.sgd(lr)
-    return optax.adam(lr)
+    return optax.adam(lr, b1=config.policy.adam_beta1)
 
 
 def copy_inputs(problem, state: dict) -> tuple[dict, dict, tuple[jax.Array, jax.Array]]:

@@ -57,8 +57,10 @@ def step(
     state: AdamState,
     schedule: Schedule,
     foreach: bool = True,
+    b1: float = B1,
 ) -> tuple[list[torch.Tensor], AdamState]:
-    """One descent step of ``rule`` (``adam`` or ``sgd``) along ``grads``.
+    """One descent step of ``rule`` (``adam`` or ``sgd``) along ``grads``; ``b1`` is Adam's
+    first-moment decay.
 
     ``foreach=False`` uses per-tensor ops (``torch.func.vmap`` has no rules for ``_foreach``).
     """
@@ -66,27 +68,27 @@ def step(
     lr = schedule(count)
     grads = list(grads)
     if not foreach:
-        return _step_per_tensor(rule, params, grads, state, lr)
+        return _step_per_tensor(rule, params, grads, state, lr, b1)
     if rule == "sgd":
         params = list(torch._foreach_sub(params, torch._foreach_mul(grads, lr)))
         return params, (count + 1, mu, nu)
-    mu = list(torch._foreach_add(torch._foreach_mul(mu, B1), grads, alpha=1.0 - B1))
+    mu = list(torch._foreach_add(torch._foreach_mul(mu, b1), grads, alpha=1.0 - b1))
     nu = list(torch._foreach_addcmul(torch._foreach_mul(nu, B2), grads, grads, value=1.0 - B2))
     count = count + 1
-    mu_hat = torch._foreach_div(mu, 1.0 - B1**count)
+    mu_hat = torch._foreach_div(mu, 1.0 - b1**count)
     nu_hat = torch._foreach_div(nu, 1.0 - B2**count)
     updates = torch._foreach_div(mu_hat, torch._foreach_add(torch._foreach_sqrt(nu_hat), EPS))
     return list(torch._foreach_sub(params, torch._foreach_mul(updates, lr))), (count, mu, nu)
 
 
-def _step_per_tensor(rule, params, grads, state, lr):
+def _step_per_tensor(rule, params, grads, state, lr, b1=B1):
     count, mu, nu = state
     if rule == "sgd":
         return [p - lr * g for p, g in zip(params, grads)], (count + 1, mu, nu)
-    mu = [B1 * m + (1.0 - B1) * g for m, g in zip(mu, grads)]
+    mu = [b1 * m + (1.0 - b1) * g for m, g in zip(mu, grads)]
     nu = [B2 * v + (1.0 - B2) * g * g for v, g in zip(nu, grads)]
     count = count + 1
-    correction1, correction2 = 1.0 - B1**count, 1.0 - B2**count
+    correction1, correction2 = 1.0 - b1**count, 1.0 - B2**count
     params = [
         p - lr * (m / correction1) / (torch.sqrt(v / correction2) + EPS)
         for p, m, v in zip(params, mu, nu)

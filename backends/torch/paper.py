@@ -445,7 +445,7 @@ class Paper:
         old_slope = self.slope
         (self.base, self.slope), self.policy_opt = optim.step(
             self.rule.rule, [self.base, self.slope], [-g_base, -g_slope], self.policy_opt,
-            self.rule.policy,
+            self.rule.policy, b1=self.rule.beta1,
         )
         theta_mid = self.f_lambda(self.base, self.slope, log_side)
         per_vl = (self.slope - old_slope) * (self.sigma_l / self.sigma)

@@ -185,6 +185,7 @@ class SkillsetRule:
     side: optim.Schedule
     learn_side: bool
     bounds: tuple[float, float]
+    beta1: float = optim.B1  # Adam's first-moment decay on theta (``policy.adam_beta1``)
 
     @classmethod
     def from_config(cls, config: Config, rule: str, steps_per_update: int) -> SkillsetRule:
@@ -196,6 +197,7 @@ class SkillsetRule:
             optim.Schedule(config.skill_side.lr, final, total),
             config.skill_side.learn,
             (math.log(config.skill_side.minimum), math.log(config.skill_side.maximum)),
+            config.policy.adam_beta1,
         )
 
     def init(self, theta: torch.Tensor, log_side: torch.Tensor) -> tuple:
@@ -225,7 +227,9 @@ class SkillsetRule:
     def descend(self, theta, log_side, g_theta, g_side, opts):
         """One step along the loss gradients ``g_theta``, ``g_side``; returns the new values."""
         policy_opt, side_opt = opts
-        (theta,), policy_opt = optim.step(self.rule, [theta], [g_theta], policy_opt, self.policy)
+        (theta,), policy_opt = optim.step(
+            self.rule, [theta], [g_theta], policy_opt, self.policy, b1=self.beta1
+        )
         if self.learn_side:
             (log_side,), side_opt = optim.step("adam", [log_side], [g_side], side_opt, self.side)
             log_side = torch.clamp(log_side, *self.bounds)
