@@ -295,6 +295,7 @@ def pixel_encoder_apply(
     rows, cols, channels = (int(n) for n in image_shape)
     h = xp.reshape(x, (x.shape[0], rows * cols, channels))
     for weight, bias in params:
+        h = with_image_statistics(xp, h, int(weight.shape[0]))
         h = _activate(xp, h @ weight + bias, activation)
     return spatial_soft_argmax(scale_maps(h, log_scale), rows, cols, detach)
 
@@ -395,6 +396,10 @@ def keypoint_encoder_apply(
     rows, cols, channels = (int(n) for n in image_shape)
     h = xp.reshape(x, (x.shape[0], rows, cols, channels))
     for index, (weight, bias) in enumerate(params):
+        if int(weight.shape[-2]) != h.shape[-1]:  # the layer also reads the image's statistics
+            flat = xp.reshape(h, (h.shape[0], rows * cols, h.shape[-1]))
+            flat = with_image_statistics(xp, flat, int(weight.shape[-2]))
+            h = xp.reshape(flat, (h.shape[0], rows, cols, flat.shape[-1]))
         if weight.ndim == 4:
             h = _patches3x3(xp, h)
             weight = xp.reshape(weight, (9 * weight.shape[2], weight.shape[3]))
@@ -403,6 +408,20 @@ def keypoint_encoder_apply(
             h = xp.maximum(h, 0.0)
     maps = xp.reshape(h, (h.shape[0], rows * cols, h.shape[-1]))
     return keypoint_features(scale_maps(maps, log_scale), rows, cols, detach)
+
+
+def with_image_statistics(xp: Any, h: Array, in_channels: int) -> Array:
+    """Pixels ``[batch, pixels, C]`` as they are, or (when the encoder's first layer reads
+    ``in_channels = 2 C``) followed by each image's own standardisation of them (instance
+    normalisation: per image and channel, minus its mean over the pixels, over its std), so a
+    layer can read a pixel against the colours of its own image."""
+    channels = h.shape[-1]
+    if in_channels == channels:
+        return h
+    mean = xp.mean(h, axis=1, keepdims=True)
+    centred = h - mean
+    std = xp.sqrt(xp.mean(centred * centred, axis=1, keepdims=True) + 1e-6)
+    return xp.concat([h, centred / std], axis=-1)
 
 
 def _patches3x3(xp: Any, h: Array) -> Array:

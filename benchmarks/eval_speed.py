@@ -10,11 +10,18 @@ scores the same samples with the same split, one after the other in this process
 the same machine load. A fit is a name of :data:`opeb_cli.posterior_fit.FITS`, optionally with
 overrides (``name:key=value,key=value``; tuples as ``16/16/16``), so a longer fit or a larger
 network can be read against the default (how ``docs/evaluation.md`` checks convergence).
+``truth:FIT`` (e.g. ``truth:default``) fits the flat fit ``FIT`` on the rollouts' ground-truth
+positions instead of the observations, with the same split: on an image task, where the image is
+drawn from the positions and an independent background, ``I(Z; image) <= I(Z; positions)``, so
+this reads how far an image fit is from what the images could carry (a reference, itself a lower
+bound; not what ``opeb eval`` reports).
 
 Per checkpoint and fit it prints the nats (with their standard error), the steps taken and the
 step kept, and the fit's seconds (the posterior fit and the held-out scoring; the rollout is
 shared and printed once); then, for each fit, its nats minus the legacy fit's (else the first
-fit's) and the legacy fit's seconds over its own. ``--json FILE`` also writes the rows.
+fit's) and the legacy fit's seconds over its own. ``--repeat N`` runs the fits N rounds,
+interleaved, and takes each fit's median seconds, so one slow moment of a shared machine does
+not decide a ratio. ``--json FILE`` also writes the rows.
 Not a test: minutes.
 """
 
@@ -22,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -34,16 +42,24 @@ from opeb_cli import evaluation, posterior_fit  # noqa: E402
 from opeb_cli.checkpoint import load_checkpoint  # noqa: E402
 from opeb_cli.skillset import Skillset  # noqa: E402
 
+TRUTH = "truth:"  # a fit on the ground-truth positions (flat), not on the observations
+
 
 def parse_fit(text: str, images: bool) -> posterior_fit.FitSettings:
-    """``name`` or ``name:key=value,...`` to fit settings (for image observations or not)."""
+    """``name`` or ``name:key=value,...`` to fit settings (for image observations or not);
+    ``truth:FIT`` to the flat settings of ``FIT``."""
+    if text.startswith(TRUTH):
+        return posterior_fit.get_fit(text[len(TRUTH) :], images=False)
     return posterior_fit.get_fit(text, images)
 
 
 def bench_checkpoint(
-    path: Path, fits: list[str], samples: int, seed: int, backend: str | None
+    path: Path, fits: list[str], samples: int, seed: int, backend: str | None, repeat: int = 1
 ) -> list[dict[str, Any]]:
-    """One checkpoint: the samples once, then every fit on them; a row per fit."""
+    """One checkpoint: the samples once, then every fit on them; a row per fit. With
+    ``repeat`` > 1 the fits run that many rounds, interleaved (each round every fit once, in
+    order), and a row's seconds are the median over its rounds (a fit is deterministic: the
+    rounds repeat its nats and only re-measure its time)."""
     checkpoint = load_checkpoint(path)
     skillset = Skillset.from_checkpoint(checkpoint)
     backend = backend or checkpoint.meta.get("backend") or "jax"
@@ -52,28 +68,39 @@ def bench_checkpoint(
     data = evaluation.collect_samples(skillset, samples, seed)
     rollout = time.perf_counter() - started
     print(f"{env.name} ({path}): {samples:,} samples rolled out in {rollout:.1f} s", flush=True)
-    rows = []
+    chosen = []
     for text in fits:
-        settings = parse_fit(text, env.image_shape is not None)
-        started = time.perf_counter()
-        result = evaluation.score_samples(
-            data.z, data.s_n, data.l, env.skill_dim, seed,
-            fit=settings, image_shape=env.image_shape, backend=backend,
-        )
-        seconds = time.perf_counter() - started
-        row = {
-            "env": env.name, "checkpoint": str(path), "fit": settings.name, "backend": backend,
-            "nats": result.nats, "stderr": result.stderr, "fit_steps": result.fit_steps,
-            "best_step": result.best_step, "seconds": seconds, "rollout_seconds": rollout,
-            "samples": samples, "updates": checkpoint.counters.get("updates"),
-        }
-        rows.append(row)
-        print(
-            f"  {settings.name:<28} {result.nats:7.3f} ± {result.stderr:.3f} nats  "
-            f"{result.fit_steps:5d} steps (kept {result.best_step:5d})  {seconds:7.1f} s",
-            flush=True,
-        )
-    return rows
+        try:
+            chosen.append((text, parse_fit(text, env.image_shape is not None)))
+        except posterior_fit.UnknownFitError as error:  # e.g. an image-only fit, flat samples
+            print(f"  {text}: skipped ({error})", flush=True)
+    rows: dict[str, dict[str, Any]] = {}
+    for round_index in range(repeat):
+        for text, settings in chosen:
+            on_truth = text.startswith(TRUTH)
+            started = time.perf_counter()
+            result = evaluation.score_samples(
+                data.z, data.truth if on_truth else data.s_n, data.l, env.skill_dim, seed,
+                fit=settings, image_shape=None if on_truth else env.image_shape,
+                backend=backend,
+            )
+            seconds = time.perf_counter() - started
+            name = TRUTH + settings.name if on_truth else settings.name
+            row = rows.setdefault(name, {
+                "env": env.name, "checkpoint": str(path), "fit": name, "backend": backend,
+                "nats": result.nats, "stderr": result.stderr, "fit_steps": result.fit_steps,
+                "best_step": result.best_step, "rounds_seconds": [], "rollout_seconds": rollout,
+                "samples": samples, "updates": checkpoint.counters.get("updates"),
+            })
+            row["rounds_seconds"].append(seconds)
+            row["seconds"] = float(statistics.median(row["rounds_seconds"]))
+            label = f"{name:<28}" if repeat == 1 else f"{name:<24} r{round_index + 1}"
+            print(
+                f"  {label} {result.nats:7.3f} ± {result.stderr:.3f} nats  "
+                f"{result.fit_steps:5d} steps (kept {result.best_step:5d})  {seconds:7.1f} s",
+                flush=True,
+            )
+    return list(rows.values())
 
 
 def print_summary(rows: list[dict[str, Any]]) -> None:
@@ -102,12 +129,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--backend", default=None, help="default: the one that trained")
     parser.add_argument("--fits", nargs="+", default=["legacy", "default"])
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    parser.add_argument(
+        "--repeat", type=int, default=1,
+        help="rounds of the fits, interleaved; a fit's seconds are its median over them",
+    )
     args = parser.parse_args(argv)
-    for text in args.fits:
-        parse_fit(text, images=False)  # refuse a bad fit before any rollout
+    for text in args.fits:  # refuse a fit of neither kind of observation before any rollout
+        try:
+            parse_fit(text, images=False)
+        except posterior_fit.UnknownFitError:
+            parse_fit(text, images=True)
     rows = []
     for path in args.checkpoints:
-        rows.extend(bench_checkpoint(path, args.fits, args.samples, args.seed, args.backend))
+        rows.extend(
+            bench_checkpoint(path, args.fits, args.samples, args.seed, args.backend, args.repeat)
+        )
         if args.json is not None:
             args.json.write_text(json.dumps(rows, indent=2) + "\n", "utf-8")
     print_summary(rows)

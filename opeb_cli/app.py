@@ -321,8 +321,9 @@ def evaluate(
             help="The posterior fit: default (a Gaussian truncated to the skill cube; for "
             "images, its head then refined alone on the frozen encoder; "
             "docs/evaluation.md), legacy (the 8,000-step Gaussian fit of the numbers before it: "
-            "about 3-5x slower, reads lower), short (the former fast default), polyak (flat "
-            "observations: the default's Gaussian), long (images: 5,000 steps); NAME:key=value,... "
+            "about 4-5x slower, reads lower), short (the former fast default), polyak (flat "
+            "observations: the default's Gaussian), long (images: 5,000 steps), plain (images: "
+            "the image default of earlier versions' figures); NAME:key=value,... "
             "changes settings of one, e.g. default:max_steps=10000,min_steps=7600."
         ),
     ] = "default",

@@ -104,6 +104,10 @@ class FitSettings:
     # images only: each encoder map, before its soft-argmax and peak, is multiplied by a learned
     # factor exp(s), s starting at log(map_scale), so Adam sharpens a map by factors; 0: none
     map_scale: float = 0.0
+    # images only: 1, the encoders' first layers also read each image standardised by its own
+    # pixels' mean and std per channel (instance normalisation), beside the pixels as they are;
+    # 2, every encoder layer reads its input maps so as well; 0: neither
+    image_statistics: int = 0
 
     def replace(self, **changes: Any) -> FitSettings:
         """A copy with ``changes``; the name gets a ``*`` when anything changed."""
@@ -169,14 +173,16 @@ DEFAULT = POLYAK.replace(
 )
 # The default, images: the truncated head as for flat observations, reading each image through
 # the pointwise encoder and a keypoint one (a 3x3 convolution, two 1x1; each last map's soft-argmax
-# position and peak) side by side: either alone read lower on one of the two image tasks. 3,000
-# steps of 128 at 4e-3, validated every 250 (a check of 5,000 images costs about 17 steps), then
-# 4,000 steps of the head alone on the frozen encoder's features (about a fifth of a full step
-# each), take about a third of the legacy fit's time. The head phase read 0.11 and 0.26 nats
-# more on a qr-nav and a qr-pick-place checkpoint; the encoder is still not converged
-# (docs/evaluation.md): a 10,000-step joint fit reads more again. Each map's learned scale,
-# starting at 4, read 0.17 more on average over five qr-pick-place checkpoints (-0.27 to
-# +0.67 each) and 0.06 more on a qr-nav one, in the same steps.
+# position and peak) side by side: either alone read lower on one of the two image tasks. Both
+# encoders also read each image standardised by its own pixels (image_statistics), which read
+# 0.3 to 0.4 nats more on a qr-nav checkpoint and 0.9 to 1.3 on a qr-pick-place one. 2,000 steps
+# of 128 at 4e-3 (they read what 2,200 and 3,000 do with the statistics), validated every 250,
+# then 4,000 steps of the head alone on the frozen encoders' features (about a fifth of a full
+# step each; 0.11 and 0.26 nats more when measured) take about a quarter of the legacy fit's
+# time. Each map's learned scale, starting at 4, read 0.17 more on average over five
+# qr-pick-place checkpoints (-0.27 to +0.67 each) and 0.06 more on a qr-nav one. The image fit
+# is not converged (docs/evaluation.md, "Each image read against its own colours"): the same
+# flat fit on the rollouts' ground-truth positions reads 1.4 nats more on qr-nav.
 DEFAULT_IMAGES = SHORT_IMAGES.replace(
     name="default",
     head="truncated",
@@ -184,17 +190,24 @@ DEFAULT_IMAGES = SHORT_IMAGES.replace(
     encoder="both",
     encoder_channels=(16, 16, 16),
     encoder_kernels=(3, 1, 1),
-    max_steps=3000,
-    min_steps=2300,
+    max_steps=2000,
+    min_steps=1500,
     eval_every=250,
     head_steps=4000,
     map_scale=4.0,
+    image_statistics=1,
+)
+# the image default before each image's statistics (and with 3,000 joint steps): the fit of
+# the figures of earlier versions, kept so that they can be reproduced and compared
+PLAIN_IMAGES = DEFAULT_IMAGES.replace(
+    name="plain", image_statistics=0, max_steps=3000, min_steps=2300
 )
 # the image default with 5,000 joint steps checked every 100 (then the same head phase)
 LONG_IMAGES = DEFAULT_IMAGES.replace(name="long", max_steps=5000, min_steps=3800, eval_every=100)
 FITS = {"default": DEFAULT, "legacy": LEGACY, "polyak": POLYAK, "short": SHORT}
 IMAGE_FITS = {
-    "default": DEFAULT_IMAGES, "legacy": LEGACY, "long": LONG_IMAGES, "short": SHORT_IMAGES
+    "default": DEFAULT_IMAGES, "legacy": LEGACY, "long": LONG_IMAGES, "plain": PLAIN_IMAGES,
+    "short": SHORT_IMAGES,
 }
 
 
@@ -256,7 +269,8 @@ def _override(settings: FitSettings, item: str) -> tuple[str, Any]:
             value, ok = text, text in _CHOICES.get(key, (text,))
         elif isinstance(current, int):
             value = int(text)
-            ok = value >= (0 if key in ("patience", "warmup", "head_steps") else 1)
+            zero = ("patience", "warmup", "head_steps", "image_statistics")
+            ok = value >= (0 if key in zero else 1) and (key != "image_statistics" or value <= 2)
         else:
             value = float(text)
             # fractions of a schedule or a moving average's decay: at most 1 (the decay below 1)
@@ -367,15 +381,18 @@ def initial_params(
         # (measured: docs/evaluation.md). It starts instead at the std of the uniform skill.
         log_std_bias = params["head"][-1][1][skill_dim:]
         log_std_bias += np.float32(TRUNCATED_START_LOG_STD)
+    statistics = settings.image_statistics
     if image_shape is not None and settings.encoder == "both":
-        params["encoder"] = _encoder_layers(rng, image_shape[2], POINTWISE_CHANNELS, ())
+        params["encoder"] = _encoder_layers(
+            rng, image_shape[2], POINTWISE_CHANNELS, (), statistics
+        )
         params["keypoints"] = _encoder_layers(
-            rng, image_shape[2], settings.encoder_channels, settings.encoder_kernels
+            rng, image_shape[2], settings.encoder_channels, settings.encoder_kernels, statistics
         )
     elif image_shape is not None:
         kernels = settings.encoder_kernels if settings.encoder == "keypoints" else ()
         params["encoder"] = _encoder_layers(
-            rng, image_shape[2], settings.encoder_channels, kernels
+            rng, image_shape[2], settings.encoder_channels, kernels, statistics
         )
     if image_shape is not None and settings.map_scale > 0.0:
         params["map_scales"] = [_map_scales(params, settings.map_scale)]
@@ -392,13 +409,24 @@ def _map_scales(params: dict[str, Layers], scale: float) -> tuple[np.ndarray, np
 
 
 def _encoder_layers(
-    rng: np.random.Generator, in_channels: int, channels: tuple[int, ...], kernels: tuple[int, ...]
+    rng: np.random.Generator,
+    in_channels: int,
+    channels: tuple[int, ...],
+    kernels: tuple[int, ...],
+    statistics: int = 0,
 ) -> Layers:
-    """Convolution layers: 1x1 (``[in, out]``) unless ``kernels`` says 3 (``[3, 3, in, out]``)."""
+    """Convolution layers: 1x1 (``[in, out]``) unless ``kernels`` says 3 (``[3, 3, in, out]``).
+
+    A layer that also reads its input's image statistics (``statistics`` 1: the first; 2: every
+    one; :func:`backends.core.with_image_statistics`) has twice its input channels."""
     sizes = (in_channels, *channels)
     return [
-        _uniform_layers(rng, pair, (3, 3) if kernels and kernels[index] == 3 else ())[0]
-        for index, pair in enumerate(zip(sizes[:-1], sizes[1:]))
+        _uniform_layers(
+            rng,
+            (n_in * (2 if statistics >= (1 if index == 0 else 2) else 1), n_out),
+            (3, 3) if kernels and kernels[index] == 3 else (),
+        )[0]
+        for index, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:]))
     ]
 
 

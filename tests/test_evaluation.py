@@ -237,7 +237,7 @@ def test_a_fit_text_changes_settings_of_a_named_fit_and_names_itself() -> None:
     )
     # everything not named is the named fit's
     assert longer.replace(
-        max_steps=3000, min_steps=2300, hidden=(256, 256, 256), name="default"
+        max_steps=2000, min_steps=1500, hidden=(256, 256, 256), name="default"
     ) == posterior_fit.get_fit("default", images=True)
     assert posterior_fit.get_fit("legacy:", images=False) == posterior_fit.get_fit("legacy")
 
@@ -254,6 +254,7 @@ def test_a_fit_text_changes_settings_of_a_named_fit_and_names_itself() -> None:
         ("default:hidden=256/0", "bad value '256/0'"),
         ("default:encoder_kernels=3/5/1", "encoder_kernels must be 1 or 3"),
         ("default:encoder_channels=16/16", "one per layer"),
+        ("default:image_statistics=3", "bad value '3'"),
         ("fastest:max_steps=10", "unknown fit 'fastest'"),
     ],
 )
