@@ -175,7 +175,7 @@ DEFAULT = POLYAK.replace(
 # the pointwise encoder and a keypoint one (a 3x3 convolution, two 1x1; each last map's soft-argmax
 # position and peak) side by side: either alone read lower on one of the two image tasks. Both
 # encoders also read each image standardised by its own pixels (image_statistics), which read
-# 0.3 to 0.4 nats more on a qr-nav checkpoint and 0.9 to 1.3 on a qr-pick-place one. 2,000 steps
+# 0.1 to 0.4 nats more on qr-nav checkpoints and 0.9 to 1.2 on a qr-pick-place one. 2,000 steps
 # of 128 at 4e-3 (they read what 2,200 and 3,000 do with the statistics), validated every 250,
 # then 4,000 steps of the head alone on the frozen encoders' features (about a fifth of a full
 # step each; 0.11 and 0.26 nats more when measured) take about a quarter of the legacy fit's
