@@ -263,7 +263,10 @@ def test_a_stalled_four_rooms_run_learns_only_when_restarted(below):
     sets = [
         f"restart.below={'null' if below is None else below}",
         "restart.after=251",  # the first update after the fixture's 250
-        "budget.updates=350",
+        # 150 updates after the fixture's 250: on the machine of this change (an AMD EPYC,
+        # float32 rounding of its own) the restarted run read log q 2.32 after 100 of them and
+        # 3.53 after 150, the stalled one 1.10 (350 updates sufficed on the earlier machine)
+        "budget.updates=400",
         "logging.log_every=1",
         "logging.quick_eval_every=100000",
         "logging.checkpoint_every=100000",

@@ -19,8 +19,12 @@ from opeb_cli import evaluation, posterior_fit  # noqa: E402
 
 
 def test_torch_and_jax_fits_agree_within_the_standard_error() -> None:
-    # Offsets spread over 0.05 x 0.05 against step noise 0.003: a broad, quickly fitted posterior.
-    samples = evaluation.collect_samples(HandMadeSkillset(side=1.0, spread=0.05), 5_000, seed=0)
+    # Offsets spread over half of each room against step noise 0.003, 3,000 steps: on this
+    # machine the two backends read 5.797 / 5.803, 5.792 / 5.799 and 5.783 / 5.796 at fit seeds
+    # 0 / 1 / 2 (standard error 0.03). A spread of 0.05 of a room, where the offset that tells
+    # the skills apart is a small ripple on the room centres, is no test of agreement: there
+    # fits of either backend land anywhere from 0 to 1.7 nats with the seed (docs/evaluation.md).
+    samples = evaluation.collect_samples(HandMadeSkillset(side=1.0, spread=0.5), 5_000, seed=0)
     results = {
         backend: evaluation.score_samples(
             samples.z, samples.s_n, samples.l, 2, seed=0, steps=3000, backend=backend
@@ -28,7 +32,7 @@ def test_torch_and_jax_fits_agree_within_the_standard_error() -> None:
         for backend in ("jax", "torch")
     }
     jax_result, torch_result = results["jax"], results["torch"]
-    assert 1.0 < jax_result.nats < 1.8
+    assert 5.5 < jax_result.nats < 6.1
     assert abs(torch_result.nats - jax_result.nats) < jax_result.stderr
     np.testing.assert_array_equal(torch_result.test_index, jax_result.test_index)
 
@@ -56,19 +60,20 @@ def test_both_backends_take_the_same_steps(image_shape, fit) -> None:
         s_n = rng.uniform(0, 1, (n, 13 * 13 * 3)).astype(np.float32)
     results = [
         evaluation.score_samples(
-            z, s_n, 1.0, 2, seed=4, steps=30, eval_every=10, image_shape=image_shape,
+            z, s_n, 1.0, 2, seed=4, steps=8, eval_every=4, image_shape=image_shape,
             backend=backend, fit=fit,
         )
         for backend in ("jax", "torch")
     ]
     jax_result, torch_result = results
     assert torch_result.best_step == jax_result.best_step
-    # Adam divides by the root of tiny second moments, so rounding grows to ~0.1% in 30 steps;
-    # on random images, after the image default's switch from the Gaussian's loss to the
-    # truncated one at step 15, to ~1% (measured: 2e-6 apart at step 16, 6e-4 at 20, 1e-2 at 30).
-    tolerance = 2e-2 if image_shape is not None and fit == "default" else 5e-3
+    # The same steps: 8 of them (for images, 8 joint then 8 of the head alone), the default's
+    # switch to the truncated loss at step 4 included, agree to float32 rounding. Later, Adam's
+    # division by the root of tiny second moments grows that rounding chaotically (measured on
+    # these random images: 1e-4 to 2e-2 apart after 16 steps, 7e-3 to 0.12 after 30, depending
+    # on the fit), so longer fits are compared by their nats (the test above), not step by step.
     np.testing.assert_allclose(
-        torch_result.test_log_q, jax_result.test_log_q, rtol=tolerance, atol=tolerance
+        torch_result.test_log_q, jax_result.test_log_q, rtol=1e-3, atol=1e-3
     )
 
 
