@@ -411,10 +411,12 @@ def keypoint_encoder_apply(
 
 
 def with_image_statistics(xp: Any, h: Array, in_channels: int) -> Array:
-    """Pixels ``[batch, pixels, C]`` as they are, or (when the encoder's first layer reads
+    """Maps ``[batch, pixels, C]`` as they are, or (when the layer about to read them takes
     ``in_channels = 2 C``) followed by each image's own standardisation of them (instance
-    normalisation: per image and channel, minus its mean over the pixels, over its std), so a
-    layer can read a pixel against the colours of its own image."""
+    normalisation: per image and channel, minus its mean over the pixels, over its std), so the
+    layer can read a pixel against the colours of its own image. The evaluation posterior's
+    ``image_statistics`` sets which layers take them (:mod:`opeb_cli.posterior_fit`); the
+    training abstraction's encoders never do."""
     channels = h.shape[-1]
     if in_channels == channels:
         return h

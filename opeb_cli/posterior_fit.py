@@ -14,7 +14,9 @@ owns everything of the posterior fit that is the same whatever framework runs it
   observations, an encoder: ``pointwise`` (the legacy 1x1 ReLU convolutions and a spatial
   soft-argmax, :func:`backends.core.pixel_encoder_apply`), ``keypoints`` (3x3 and 1x1
   convolutions whose last maps each give a soft-argmax position and a peak value,
-  :func:`backends.core.keypoint_encoder_apply`) or ``both`` side by side (the image default);
+  :func:`backends.core.keypoint_encoder_apply`) or ``both`` side by side (the image default),
+  whose first layers (``image_statistics``) may also read each image standardised by its own
+  pixels (:func:`backends.core.with_image_statistics`; the image default does);
 - the posterior's family (``head``): a diagonal Gaussian, or (the default) the same Gaussian
   truncated to the cube ``[-1/2, 1/2]^d`` that ``u = z / l`` fills
   (:func:`backends.core.truncated_gaussian_log_prob`): a valid density on the skills' known
