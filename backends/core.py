@@ -396,10 +396,7 @@ def keypoint_encoder_apply(
     rows, cols, channels = (int(n) for n in image_shape)
     h = xp.reshape(x, (x.shape[0], rows, cols, channels))
     for index, (weight, bias) in enumerate(params):
-        if int(weight.shape[-2]) != h.shape[-1]:  # the layer also reads the image's statistics
-            flat = xp.reshape(h, (h.shape[0], rows * cols, h.shape[-1]))
-            flat = with_image_statistics(xp, flat, int(weight.shape[-2]))
-            h = xp.reshape(flat, (h.shape[0], rows, cols, flat.shape[-1]))
+        h = with_image_statistics(xp, h, int(weight.shape[-2]))
         if weight.ndim == 4:
             h = _patches3x3(xp, h)
             weight = xp.reshape(weight, (9 * weight.shape[2], weight.shape[3]))
@@ -411,18 +408,18 @@ def keypoint_encoder_apply(
 
 
 def with_image_statistics(xp: Any, h: Array, in_channels: int) -> Array:
-    """Maps ``[batch, pixels, C]`` as they are, or (when the layer about to read them takes
-    ``in_channels = 2 C``) followed by each image's own standardisation of them (instance
-    normalisation: per image and channel, minus its mean over the pixels, over its std), so the
+    """Maps ``[batch, pixels..., C]`` (the pixels flat or as rows and columns) as they are, or
+    (when the layer about to read them takes ``in_channels = 2 C``) followed by each image's
+    own standardisation of them (instance normalisation: per image and channel, minus its mean
+    over the pixels, over its std), so the
     layer can read a pixel against the colours of its own image. The evaluation posterior's
     ``image_statistics`` sets which layers take them (:mod:`opeb_cli.posterior_fit`); the
     training abstraction's encoders never do."""
-    channels = h.shape[-1]
-    if in_channels == channels:
+    if in_channels == h.shape[-1]:
         return h
-    mean = xp.mean(h, axis=1, keepdims=True)
-    centred = h - mean
-    std = xp.sqrt(xp.mean(centred * centred, axis=1, keepdims=True) + 1e-6)
+    pixels = tuple(range(1, h.ndim - 1))
+    centred = h - xp.mean(h, axis=pixels, keepdims=True)
+    std = xp.sqrt(xp.mean(centred * centred, axis=pixels, keepdims=True) + 1e-6)
     return xp.concat([h, centred / std], axis=-1)
 
 
