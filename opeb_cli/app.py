@@ -379,6 +379,7 @@ def evaluate(
             "fit": result.fit,
             "fit_steps": result.fit_steps,
             "best_step": result.best_step,
+            "blend_colours": result.blend_colours,
             "provenance": provenance.provenance(),
         }
     )

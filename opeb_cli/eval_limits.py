@@ -3,8 +3,9 @@ and a samples file it could not write.
 
 The memory bound follows from the environment's sizes: every sample keeps its skill, action,
 terminal observation and truth (float32), the fit holds standardised copies of the training and
-validation observations (and the backend its own), and an image fit also holds the encoder's
-activations for the validation split. Rollouts and scoring go in fixed chunks
+validation observations (and the backend its own), an image fit also holds the encoder's
+activations for the validation split, and the image default a copy of the images with their
+blend maps, which the copies above are then made of. Rollouts and scoring go in fixed chunks
 (:mod:`opeb_cli.evaluation`), so nothing else grows with the count.
 """
 
@@ -16,7 +17,7 @@ from pathlib import Path
 
 from environments import Environment
 from opeb_cli.evaluation import MIN_SAMPLES, SPLIT
-from opeb_cli.posterior_fit import DEFAULT, LEGACY
+from opeb_cli.posterior_fit import DEFAULT, DEFAULT_IMAGES, LEGACY
 
 FLOAT = 4  # bytes of a float32
 RESERVE = 1 << 30  # bytes left for the libraries, the network and one chunk of rollouts
@@ -29,7 +30,13 @@ class EvalInputError(ValueError):
 def bytes_per_sample(env: Environment) -> int:
     """About how many bytes one evaluated sample of ``env`` takes, at the most."""
     kept = env.skill_dim + env.action_dim + env.obs_dim + env.truth_dim
-    fitted = 2 * (SPLIT[0] + SPLIT[1]) * (env.obs_dim + env.skill_dim)
+    read = env.obs_dim  # what the fit reads of each observation
+    if env.image_shape is not None and DEFAULT_IMAGES.blend_maps:
+        # the images with every blend map at the most (:mod:`opeb_cli.blend_maps`), a copy
+        channels = env.image_shape[2]
+        read = env.obs_dim * (channels + 2**channels) // channels
+        kept += read
+    fitted = 2 * (SPLIT[0] + SPLIT[1]) * (read + env.skill_dim)
     activations = 0.0
     if env.image_shape is not None:
         pixels = env.image_shape[0] * env.image_shape[1]

@@ -1,6 +1,7 @@
 """How ``opeb eval`` shows its progress: bars on a terminal, otherwise one line per phase.
 
 Both follow :class:`opeb_cli.evaluation.Progress`: the phases ``rollout`` (skills executed),
+``maps`` (images read as blend maps, when the fit reads them: :mod:`opeb_cli.blend_maps`),
 ``fit`` (steps of the most the fit takes; it ends with a call whose ``done`` equals ``total``,
 also when the fit stopped early) and ``score`` (held-out samples). Everything goes to stderr, so
 ``opeb eval --json`` still prints one JSON object on stdout.
@@ -19,6 +20,7 @@ from rich.progress import Progress as RichProgress
 
 PHASES = {
     "rollout": "rolling out skills",
+    "maps": "reading blend maps",
     "fit": "fitting the posterior",
     "score": "scoring held-out samples",
 }
@@ -36,7 +38,12 @@ class LineProgress:
         started = self._started.setdefault(phase, now)
         if done < total:
             return
-        words = {"rollout": "skills executed", "fit": "steps", "score": "held-out samples"}
+        words = {
+            "rollout": "skills executed",
+            "maps": "images",
+            "fit": "steps",
+            "score": "held-out samples",
+        }
         extra = f", {detail}" if detail else ""
         self._stream.write(
             f"{phase}: {done:,} {words.get(phase, 'done')}{extra} ({now - started:.1f} s)\n"

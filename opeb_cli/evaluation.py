@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import importlib
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -26,13 +27,15 @@ from typing import Any, Protocol
 import numpy as np
 
 from environments import Environment
-from opeb_cli import posterior_fit
+from opeb_cli import blend_maps, posterior_fit
 from opeb_cli.posterior_fit import FitSettings
 
 ROLLOUT_CHUNK = 4096  # skills executed at once: bounds the rollout's memory, fixes the streams
 # held-out samples scored at once: posterior_fit.ENCODE_CHUNK, so that scoring an image posterior
 # reuses the encoder compiled for its validation
 SCORE_CHUNK = posterior_fit.ENCODE_CHUNK
+CUBE_SLACK = 1e-5  # how far past the skill cube's faces a float32 skill may round
+EXP_LIMIT = 709.0  # the largest nats whose exp is a finite float
 SPLIT = (0.7, 0.1, 0.2)
 MIN_SAMPLES = 20  # the fewest the 70/10/20 split takes (14 / 2 / 4)
 STREAM_TAG = 0x0E7A1  # keeps the protocol's NumPy streams apart from any training generator
@@ -80,7 +83,8 @@ class EvalResult:
     ``nats_per_coordinate`` splits ``nats`` by skill coordinate: the posterior is diagonal, so
     ``nats`` is the sum over coordinates ``i`` of ``H(Z_i) + mean log q(z_i | s_n)``, and a
     coordinate near 0 is one the final states say nothing of. ``test_index`` and ``test_log_q``
-    (per held-out sample) are kept for dumping.
+    (per held-out sample) are kept for dumping. ``blend_colours``: the pure colours whose blend
+    maps an image fit read (:mod:`opeb_cli.blend_maps`; empty when none).
     """
 
     nats: float
@@ -96,6 +100,7 @@ class EvalResult:
     nats_per_coordinate: list[float] = field(default_factory=list)
     test_index: np.ndarray | None = field(default=None, repr=False)
     test_log_q: np.ndarray | None = field(default=None, repr=False)
+    blend_colours: list[list[float]] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
         """The plain fields (numbers, the fit's settings), ready for JSON."""
@@ -238,7 +243,17 @@ def score_samples(
     settings = _settings(fit, steps, batch, eval_every, image_shape is not None)
     z, s_n = _check_inputs(z, s_n, side, skill_dim, image_shape)
     train, valid, test = split_indices(len(z), seed)
+    colours: list[list[float]] = []  # the pure colours whose blend maps the fit reads
+    if image_shape is not None and settings.blend_maps:
+        s_n, image_shape, colours = blend_maps.with_blend_maps(
+            s_n, image_shape, settings.blend_maps, train, _maps_progress(progress)
+        )
+    maps = len(colours)  # channels after each pixel's own, read as they are (in [0, 1])
     mean, std = standardisation(s_n[train])
+    if maps:
+        mapped = np.arange(s_n.shape[1]) % image_shape[2] >= image_shape[2] - maps
+        mean, std = np.where(mapped, 0.0, mean), np.where(mapped, 1.0, std)
+        mean, std = mean.astype(np.float32), std.astype(np.float32)
     u = (z / side).astype(np.float32)
     fitter = _posterior_fitter(backend)
 
@@ -278,7 +293,8 @@ def score_samples(
     return EvalResult(
         nats=nats,
         stderr=float(np.std(per_sample) / math.sqrt(len(test))),
-        exp_nats=float(math.exp(nats)),
+        # a near-deterministic skillset's nats can pass what exp holds in a float
+        exp_nats=math.exp(nats) if nats < EXP_LIMIT else math.inf,
         h_z=h_z,
         h_z_given_sn=float(-np.mean(log_q)),
         samples=len(z),
@@ -289,7 +305,15 @@ def score_samples(
         nats_per_coordinate=[float(v) for v in coordinate_sums / len(test)],
         test_index=test,
         test_log_q=log_q,
+        blend_colours=colours,
     )
+
+
+def _maps_progress(progress: Progress | None) -> Callable[[int, int], None] | None:
+    """The blend maps' progress as the phase ``maps`` of ``progress``."""
+    if progress is None:
+        return None
+    return lambda done, total: progress("maps", done, total)
 
 
 def _settings(
@@ -329,6 +353,14 @@ def _check_inputs(
         )
     if not side > 0:
         raise ValueError(f"the skill side must be positive, got {side}")
+    # the posterior's truncated head is a density on the skill cube: a skill outside it would
+    # be scored by a density that does not hold there
+    reach = float(np.max(np.abs(z))) if z.size else 0.0
+    if reach > side / 2 * (1 + CUBE_SLACK):
+        raise ValueError(
+            f"skills must lie in the cube of side {side} (|z| <= {side / 2}); "
+            f"one has |z| = {reach:.4g}"
+        )
     if len(z) < MIN_SAMPLES:
         raise ValueError(
             f"need at least {MIN_SAMPLES} samples to split 70/10/20, got {len(z)}"

@@ -9,14 +9,18 @@ owns everything of the posterior fit that is the same whatever framework runs it
   ``default``, ``legacy`` (the fixed 8,000-step Gaussian fit behind the project's earlier
   numbers, kept so that ``benchmarks/eval_speed.py`` can measure both side by side) and
   ``short`` (the fast Gaussian fit that was the default before); flat observations also have
-  ``polyak`` (the default's Gaussian: the weights' moving average, :data:`POLYAK`);
+  ``polyak`` (the default's Gaussian: the weights' moving average, :data:`POLYAK`), images
+  ``long``, ``pixels`` and ``plain`` (earlier image defaults, :data:`IMAGE_FITS`);
 - the network: a ReLU MLP ending in a Gaussian head (mean, log std), after, for image
   observations, an encoder: ``pointwise`` (the legacy 1x1 ReLU convolutions and a spatial
   soft-argmax, :func:`backends.core.pixel_encoder_apply`), ``keypoints`` (3x3 and 1x1
   convolutions whose last maps each give a soft-argmax position and a peak value,
   :func:`backends.core.keypoint_encoder_apply`) or ``both`` side by side (the image default),
   whose first layers (``image_statistics``) may also read each image standardised by its own
-  pixels (:func:`backends.core.with_image_statistics`; the image default does);
+  pixels (:func:`backends.core.with_image_statistics`; the image default does), and whose input
+  may also hold each pixel's blend maps (``blend_maps``, :mod:`opeb_cli.blend_maps`: how much of
+  a pure colour blended over one of its image's own most frequent colours makes it, computed
+  by :mod:`opeb_cli.evaluation` before the fit; the image default reads them);
 - the posterior's family (``head``): a diagonal Gaussian, or (the default) the same Gaussian
   truncated to the cube ``[-1/2, 1/2]^d`` that ``u = z / l`` fills
   (:func:`backends.core.truncated_gaussian_log_prob`): a valid density on the skills' known
@@ -57,6 +61,8 @@ from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
 import numpy as np
+
+MAX_PALETTE = 8  # the most palette colours a fit's blend maps may read against
 
 STREAM_TAG = 0x0E7A2  # the posterior fit's NumPy stream, apart from the protocol's sampling
 
@@ -110,6 +116,10 @@ class FitSettings:
     # pixels' mean and std per channel (instance normalisation), beside the pixels as they are;
     # 2, every encoder layer reads its input maps so as well; 0: neither
     image_statistics: int = 0
+    # images only: every pixel also read as each pure colour blended over one of its image's
+    # this many most frequent colours (:mod:`opeb_cli.blend_maps`), extra channels beside the
+    # pixels; 0: none
+    blend_maps: int = 0
 
     def replace(self, **changes: Any) -> FitSettings:
         """A copy with ``changes``; the name gets a ``*`` when anything changed."""
@@ -177,14 +187,15 @@ DEFAULT = POLYAK.replace(
 # the pointwise encoder and a keypoint one (a 3x3 convolution, two 1x1; each last map's soft-argmax
 # position and peak) side by side: either alone read lower on one of the two image tasks. Both
 # encoders also read each image standardised by its own pixels (image_statistics), which read
-# 0.1 to 0.4 nats more on qr-nav checkpoints and 0.9 to 1.2 on a qr-pick-place one. 2,000 steps
-# of 128 at 4e-3 (they read what 2,200 and 3,000 do with the statistics), validated every 250,
-# then 4,000 steps of the head alone on the frozen encoders' features (about a fifth of a full
-# step each; 0.11 and 0.26 nats more when measured) take about a quarter of the legacy fit's
-# time. Each map's learned scale, starting at 4, read 0.17 more on average over five
-# qr-pick-place checkpoints (-0.27 to +0.67 each) and 0.06 more on a qr-nav one. The image fit
-# is not converged (docs/evaluation.md, "Each image read against its own colours"): the same
-# flat fit on the rollouts' ground-truth positions reads 1.4 nats more on qr-nav.
+# 0.1 to 0.4 nats more on qr-nav checkpoints and 0.9 to 1.2 on a qr-pick-place one, and every
+# pixel as pure colours blended over one of its image's two most frequent colours (blend_maps:
+# opeb_cli.blend_maps), which read 1.4 nats more over five qr-nav seeds and 3.8 more over five
+# qr-pick-place ones, within 0.15 and 0.8 of the same fit on the rollouts' true positions.
+# 2,000 steps of 128 at 4e-3, validated every 250, then 4,000 steps of the head alone on the
+# frozen encoders' features (about a fifth of a full step each; 0.11 and 0.26 nats more when
+# measured). Each map's learned scale, starting at 4, read 0.17 more on average over five
+# qr-pick-place checkpoints (-0.27 to +0.67 each) and 0.06 more on a qr-nav one. Not converged:
+# 5,000 joint steps read 0.2 and 0.5 nats more (docs/evaluation.md, "Each pixel as a blend").
 DEFAULT_IMAGES = SHORT_IMAGES.replace(
     name="default",
     head="truncated",
@@ -198,18 +209,21 @@ DEFAULT_IMAGES = SHORT_IMAGES.replace(
     head_steps=4000,
     map_scale=4.0,
     image_statistics=1,
+    blend_maps=2,
 )
+# the image default before the blend maps, whose encoders learn to read the pixels alone
+PIXELS_IMAGES = DEFAULT_IMAGES.replace(name="pixels", blend_maps=0)
 # the image default before each image's statistics (and with 3,000 joint steps): the fit of
 # the figures of earlier versions, kept so that they can be reproduced and compared
-PLAIN_IMAGES = DEFAULT_IMAGES.replace(
+PLAIN_IMAGES = PIXELS_IMAGES.replace(
     name="plain", image_statistics=0, max_steps=3000, min_steps=2300
 )
 # the image default with 5,000 joint steps checked every 100 (then the same head phase)
 LONG_IMAGES = DEFAULT_IMAGES.replace(name="long", max_steps=5000, min_steps=3800, eval_every=100)
 FITS = {"default": DEFAULT, "legacy": LEGACY, "polyak": POLYAK, "short": SHORT}
 IMAGE_FITS = {
-    "default": DEFAULT_IMAGES, "legacy": LEGACY, "long": LONG_IMAGES, "plain": PLAIN_IMAGES,
-    "short": SHORT_IMAGES,
+    "default": DEFAULT_IMAGES, "legacy": LEGACY, "long": LONG_IMAGES, "pixels": PIXELS_IMAGES,
+    "plain": PLAIN_IMAGES, "short": SHORT_IMAGES,
 }
 
 
@@ -271,8 +285,9 @@ def _override(settings: FitSettings, item: str) -> tuple[str, Any]:
             value, ok = text, text in _CHOICES.get(key, (text,))
         elif isinstance(current, int):
             value = int(text)
-            zero = ("patience", "warmup", "head_steps", "image_statistics")
-            ok = value >= (0 if key in zero else 1) and (key != "image_statistics" or value <= 2)
+            zero = ("patience", "warmup", "head_steps", "image_statistics", "blend_maps")
+            top = {"image_statistics": 2, "blend_maps": MAX_PALETTE}.get(key, value)
+            ok = (0 if key in zero else 1) <= value <= top
         else:
             value = float(text)
             # fractions of a schedule or a moving average's decay: at most 1 (the decay below 1)

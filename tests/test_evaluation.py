@@ -116,6 +116,16 @@ def test_images_of_the_wrong_shape_are_refused() -> None:
         )
 
 
+def test_skills_outside_the_cube_are_refused_before_any_fit() -> None:
+    # the truncated head is a density on the cube: a skill past its faces (say, scored with the
+    # wrong side) once read tens of thousands of nats
+    z = np.random.default_rng(0).uniform(-1, 1, (100, 2)).astype(np.float32)
+    s_n = np.zeros((100, 3), dtype=np.float32)
+    with pytest.raises(ValueError, match="cube of side 1.0"):
+        evaluation.score_samples(z, s_n, 1.0, 2, seed=0, steps=10)
+    assert np.isfinite(evaluation.score_samples(z, s_n, 2.0, 2, seed=0, steps=10).nats)
+
+
 def test_split_is_seventy_ten_twenty_and_disjoint() -> None:
     train, valid, test = evaluation.split_indices(1000, seed=0)
     assert (len(train), len(valid), len(test)) == (700, 100, 200)
