@@ -189,13 +189,14 @@ DEFAULT = POLYAK.replace(
 # encoders also read each image standardised by its own pixels (image_statistics), which read
 # 0.1 to 0.4 nats more on qr-nav checkpoints and 0.9 to 1.2 on a qr-pick-place one, and every
 # pixel as pure colours blended over one of its image's two most frequent colours (blend_maps:
-# opeb_cli.blend_maps), which read 1.4 nats more over five qr-nav seeds and 3.8 more over five
-# qr-pick-place ones, within 0.15 and 0.8 of the same fit on the rollouts' true positions.
-# 2,000 steps of 128 at 4e-3, validated every 250, then 4,000 steps of the head alone on the
+# opeb_cli.blend_maps), which read 1.5 nats more over five qr-nav seeds and 4.1 more over five
+# qr-pick-place ones, within 0.1 and 0.6 of the same fit on the rollouts' true positions.
+# 2,000 steps of 128 at 6e-3 (0.06 to 0.46 nats more than 4e-3 on four checkpoints with the
+# maps), validated every 250, then 4,000 steps of the head alone on the
 # frozen encoders' features (about a fifth of a full step each; 0.11 and 0.26 nats more when
 # measured). Each map's learned scale, starting at 4, read 0.17 more on average over five
 # qr-pick-place checkpoints (-0.27 to +0.67 each) and 0.06 more on a qr-nav one. Not converged:
-# 5,000 joint steps read 0.2 and 0.5 nats more (docs/evaluation.md, "Each pixel as a blend").
+# 5,000 joint steps read 0.19 and 0.12 nats more (docs/evaluation.md, "Each pixel as a blend").
 DEFAULT_IMAGES = SHORT_IMAGES.replace(
     name="default",
     head="truncated",
@@ -203,6 +204,7 @@ DEFAULT_IMAGES = SHORT_IMAGES.replace(
     encoder="both",
     encoder_channels=(16, 16, 16),
     encoder_kernels=(3, 1, 1),
+    learning_rate=6e-3,
     max_steps=2000,
     min_steps=1500,
     eval_every=250,
@@ -212,7 +214,7 @@ DEFAULT_IMAGES = SHORT_IMAGES.replace(
     blend_maps=2,
 )
 # the image default before the blend maps, whose encoders learn to read the pixels alone
-PIXELS_IMAGES = DEFAULT_IMAGES.replace(name="pixels", blend_maps=0)
+PIXELS_IMAGES = DEFAULT_IMAGES.replace(name="pixels", blend_maps=0, learning_rate=4e-3)
 # the image default before each image's statistics (and with 3,000 joint steps): the fit of
 # the figures of earlier versions, kept so that they can be reproduced and compared
 PLAIN_IMAGES = PIXELS_IMAGES.replace(

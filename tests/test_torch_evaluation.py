@@ -60,18 +60,19 @@ def test_both_backends_take_the_same_steps(image_shape, fit) -> None:
         s_n = rng.uniform(0, 1, (n, 13 * 13 * 3)).astype(np.float32)
     results = [
         evaluation.score_samples(
-            z, s_n, 1.0, 2, seed=4, steps=8, eval_every=4, image_shape=image_shape,
+            z, s_n, 1.0, 2, seed=4, steps=6, eval_every=3, image_shape=image_shape,
             backend=backend, fit=fit,
         )
         for backend in ("jax", "torch")
     ]
     jax_result, torch_result = results
     assert torch_result.best_step == jax_result.best_step
-    # The same steps: 8 of them (for images, 8 joint then 8 of the head alone), the default's
-    # switch to the truncated loss at step 4 included, agree to float32 rounding. Later, Adam's
+    # The same steps: 6 of them (for images, 6 joint then 6 of the head alone), the default's
+    # switch to the truncated loss at step 3 included, agree to float32 rounding. Later, Adam's
     # division by the root of tiny second moments grows that rounding chaotically (measured on
     # these random images: 1e-4 to 2e-2 apart after 16 steps, 7e-3 to 0.12 after 30, depending
-    # on the fit), so longer fits are compared by their nats (the test above), not step by step.
+    # on the fit; with the image default's step of 6e-3, 3e-3 apart after 8), so longer fits are
+    # compared by their nats (the test above), not step by step.
     np.testing.assert_allclose(
         torch_result.test_log_q, jax_result.test_log_q, rtol=1e-3, atol=1e-3
     )
