@@ -17,9 +17,10 @@ residual exceeds :data:`TOLERANCE`. A background pixel reads 0 on every map, a p
 sprite reads the sprite's bilinear weight on the white map.
 
 The maps are a deterministic function of each image alone (no other image, no skill, no
-ground truth), so a posterior that reads them still bounds ``I(Z; S_n)`` from below. On images
-that are not sprites blended over a few flat colours they read mostly 0 and the fit's learned
-encoders, which still read the pixels, do the work.
+ground truth), so a posterior that reads them still bounds ``I(Z; S_n)`` from below. Only the
+maps that light up are read (:func:`active_maps`); on images that are not sprites blended over a
+few flat colours none does, or on images of more than :data:`MAX_CHANNELS` channels none is made,
+and the fit's learned encoders, which read the pixels in any case, do the work alone.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ TOLERANCE = 0.02  # the largest colour residual a blend may leave and still be r
 MAX_CHANNELS = 3  # 2^C maps: the RGB (or grey) cube's corners
 QUANTUM = 1023  # colours equal after rounding to 1/1023 per channel count as one
 CHUNK = 2000  # images handled at once (a chunk's blends take about CHUNK x 100 KB)
-# A map is read only where it lights up (is above 0) on at least this share of the pixels the
+# A map is read only if it lights up (is above 0) on at least this share of the pixels the
 # busiest map lights up on: a sprite's own colour lights its map on every image, while a small
 # blend also fits other pure colours within the tolerance now and then (on qr-nav the white map
 # lit 2.1% of the pixels, the others 0.01% to 0.21%; on qr-pick-place black and white 2.3%, the
@@ -148,8 +149,11 @@ def with_blend_maps(
 ) -> tuple[np.ndarray, tuple[int, int, int], list[list[float]]]:
     """Flat images ``[n, rows * cols * C]`` with their active maps (:func:`active_maps`, judged
     on the images of the rows ``chooser``, else all) appended to every pixel's channels; the new
-    image shape; and the pure colours whose maps were kept (none: the images as they were)."""
+    image shape; and the pure colours whose maps were kept (none: the images as they were, as
+    for images of more than :data:`MAX_CHANNELS` channels)."""
     rows, cols, channels = image_shape
+    if channels > MAX_CHANNELS:  # no pure colours to read: the images as they are
+        return np.asarray(s_n, np.float32), image_shape, []
     images = np.asarray(s_n, np.float32).reshape(len(s_n), rows * cols, channels)
     judged = np.arange(len(images)) if chooser is None else np.asarray(chooser)
     # every map of a few thousand images decides which maps all the images get

@@ -118,6 +118,11 @@ def test_grey_images_get_two_maps_and_wide_ones_are_refused() -> None:
     assert np.all(maps[:, [0, 1, 2, 3, 5, 6, 7, 8]] == 0)
     with pytest.raises(blend_maps.BlendMapsError, match="blend_maps=0"):
         blend_maps.blend_maps(np.zeros((1, 4, 4), np.float32), 2)
+    # an evaluation of such images reads them as they are, with no maps
+    wide = np.full((3, 2 * 2 * 4), 0.5, np.float32)
+    same, shape, colours = blend_maps.with_blend_maps(wide, (2, 2, 4), 2)
+    assert colours == [] and shape == (2, 2, 4)
+    np.testing.assert_array_equal(same, wide)
 
 
 def test_the_fit_setting_is_checked() -> None:
