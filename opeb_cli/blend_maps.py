@@ -158,6 +158,8 @@ def with_blend_maps(
     judged = np.arange(len(images)) if chooser is None else np.asarray(chooser)
     # every map of a few thousand images decides which maps all the images get
     kept = active_maps(blend_maps(images[judged[:JUDGED]], count))
+    if not len(kept):  # nothing lights up: the images as they are
+        return images.reshape(len(s_n), -1), image_shape, []
     maps = blend_maps(images, count, progress, kept)
     joined = np.concatenate([images, maps], axis=-1)
     colours = corners(channels)[kept].tolist()

@@ -24,6 +24,13 @@ PHASES = {
     "fit": "fitting the posterior",
     "score": "scoring held-out samples",
 }
+# what a phase's count counts, in its line when it ends
+UNITS = {
+    "rollout": "skills executed",
+    "maps": "images",
+    "fit": "steps",
+    "score": "held-out samples",
+}
 
 
 class LineProgress:
@@ -38,15 +45,9 @@ class LineProgress:
         started = self._started.setdefault(phase, now)
         if done < total:
             return
-        words = {
-            "rollout": "skills executed",
-            "maps": "images",
-            "fit": "steps",
-            "score": "held-out samples",
-        }
         extra = f", {detail}" if detail else ""
         self._stream.write(
-            f"{phase}: {done:,} {words.get(phase, 'done')}{extra} ({now - started:.1f} s)\n"
+            f"{phase}: {done:,} {UNITS.get(phase, 'done')}{extra} ({now - started:.1f} s)\n"
         )
         self._stream.flush()
 
