@@ -329,6 +329,10 @@ def posterior_features(
     ``both``; unused otherwise)."""
     if image_shape is None:
         return x
+    pixels = math.prod(int(n) for n in image_shape)
+    if x.shape[1] > pixels:  # columns after the image: features the head reads as they are
+        encoded = posterior_features(params, x[:, :pixels], image_shape, encoder, detach)
+        return array_namespace(x).concat([encoded, x[:, pixels:]], axis=-1)
     # the optional per-map log scales (:func:`scale_maps`): the first encoder's, then the
     # keypoint encoder's of ``both``
     first, second = params["map_scales"][0] if "map_scales" in params else (None, None)

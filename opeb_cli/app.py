@@ -322,8 +322,8 @@ def evaluate(
             "images, its head then refined alone on the frozen encoder; "
             "docs/evaluation.md), legacy (the 8,000-step Gaussian fit of the numbers before it: "
             "about 4-5x slower, reads lower), short (the former fast default), polyak (flat "
-            "observations: the default's Gaussian), long (images: 5,000 steps), plain (images: "
-            "the image default of earlier versions' figures); NAME:key=value,... "
+            "observations: the default's Gaussian), long (images: 5,000 steps), maps, pixels and "
+            "plain (images: earlier image defaults, newest first); NAME:key=value,... "
             "changes settings of one, e.g. default:max_steps=10000,min_steps=7600."
         ),
     ] = "default",
@@ -380,6 +380,7 @@ def evaluate(
             "fit_steps": result.fit_steps,
             "best_step": result.best_step,
             "blend_colours": result.blend_colours,
+            "uniform_weight": result.uniform_weight,
             "provenance": provenance.provenance(),
         }
     )

@@ -21,6 +21,8 @@ ground truth), so a posterior that reads them still bounds ``I(Z; S_n)`` from be
 maps that light up are read (:func:`active_maps`); on images that are not sprites blended over a
 few flat colours none does, or on images of more than :data:`MAX_CHANNELS` channels none is made,
 and the fit's learned encoders, which read the pixels in any case, do the work alone.
+:func:`map_moments` sums each lit map up per image: its mass and linear centroid, a sprite's
+position when the map is its bilinear weights.
 """
 
 from __future__ import annotations
@@ -164,3 +166,21 @@ def with_blend_maps(
     joined = np.concatenate([images, maps], axis=-1)
     colours = corners(channels)[kept].tolist()
     return joined.reshape(len(s_n), -1), (rows, cols, channels + len(kept)), colours
+
+
+def map_moments(joined: np.ndarray, image_shape: tuple[int, int, int], maps: int) -> np.ndarray:
+    """Per image, each of the last ``maps`` channels' mass (its mean over the pixels) and linear
+    centroid (column, then row, in [-1, 1] as :func:`backends.core.spatial_soft_argmax`'s grid;
+    0 where the map is dark): ``[n, 3 maps]``, masses first. A sprite of a pure colour drawn
+    with bilinear weights has its map's centroid at its position."""
+    rows, cols, channels = image_shape
+    images = np.asarray(joined, np.float32).reshape(len(joined), rows * cols, channels)
+    weights = images[:, :, channels - maps :]  # [n, pixels, maps]
+    ys, xs = np.divmod(np.arange(rows * cols), cols)
+    grid_x = np.linspace(-1.0, 1.0, cols, dtype=np.float32)[xs]
+    grid_y = np.linspace(-1.0, 1.0, rows, dtype=np.float32)[ys]
+    mass = weights.sum(axis=1)
+    safe = np.maximum(mass, 1e-6)
+    centre_x = np.einsum("npk,p->nk", weights, grid_x) / safe
+    centre_y = np.einsum("npk,p->nk", weights, grid_y) / safe
+    return np.concatenate([mass / (rows * cols), centre_x, centre_y], axis=1).astype(np.float32)

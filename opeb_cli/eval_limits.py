@@ -36,6 +36,9 @@ def bytes_per_sample(env: Environment) -> int:
         channels = env.image_shape[2]
         read = env.obs_dim * (channels + 2**channels) // channels
         kept += read
+        if DEFAULT_IMAGES.blend_moments:  # and a copy with each map's three moments after it
+            read += 3 * 2**channels
+            kept += read
     fitted = 2 * (SPLIT[0] + SPLIT[1]) * (read + env.skill_dim)
     activations = 0.0
     if env.image_shape is not None:

@@ -84,7 +84,9 @@ class EvalResult:
     ``nats`` is the sum over coordinates ``i`` of ``H(Z_i) + mean log q(z_i | s_n)``, and a
     coordinate near 0 is one the final states say nothing of. ``test_index`` and ``test_log_q``
     (per held-out sample) are kept for dumping. ``blend_colours``: the pure colours whose blend
-    maps an image fit read (:mod:`opeb_cli.blend_maps`; empty when none).
+    maps an image fit read (:mod:`opeb_cli.blend_maps`; empty when none). ``uniform_weight``:
+    the weight of the uniform density mixed into each coordinate's posterior, chosen on the
+    validation split (the fit's ``uniform_mix``; 0: the posterior as fitted).
     """
 
     nats: float
@@ -101,6 +103,7 @@ class EvalResult:
     test_index: np.ndarray | None = field(default=None, repr=False)
     test_log_q: np.ndarray | None = field(default=None, repr=False)
     blend_colours: list[list[float]] = field(default_factory=list)
+    uniform_weight: float = 0.0
 
     def summary(self) -> dict[str, Any]:
         """The plain fields (numbers, the fit's settings), ready for JSON."""
@@ -249,11 +252,9 @@ def score_samples(
             s_n, image_shape, settings.blend_maps, train, _maps_progress(progress)
         )
     maps = len(colours)  # channels after each pixel's own, read as they are (in [0, 1])
-    mean, std = standardisation(s_n[train])
-    if maps:
-        mapped = np.arange(s_n.shape[1]) % image_shape[2] >= image_shape[2] - maps
-        mean, std = np.where(mapped, 0.0, mean), np.where(mapped, 1.0, std)
-        mean, std = mean.astype(np.float32), std.astype(np.float32)
+    if maps and settings.blend_moments:  # each map's mass and centroid, after the image
+        s_n = np.concatenate([s_n, blend_maps.map_moments(s_n, image_shape, maps)], axis=1)
+    mean, std = input_standardisation(s_n[train], image_shape, maps)
     u = (z / side).astype(np.float32)
     fitter = _posterior_fitter(backend)
 
@@ -276,6 +277,13 @@ def score_samples(
     if progress is not None:
         detail = f"kept step {fitted.best_step:,} (validation log q {fitted.best_score:.3f})"
         progress("fit", fitted.steps, fitted.steps, detail)
+    weight = 0.0
+    if settings.uniform_mix > 0.0:  # the uniform mixture's weight, chosen on validation
+        valid_terms = np.concatenate([
+            fitted.log_prob_terms(standardised(rows), u[rows])
+            for rows in np.array_split(valid, -(-len(valid) // SCORE_CHUNK))
+        ])
+        weight = posterior_fit.choose_uniform_weight(valid_terms, settings.uniform_mix)
     h_z = skill_dim * math.log(side)
     log_q = np.empty(len(test), np.float64)
     # log q(u | s_n) is the sum of its coordinates' terms log q(u_i | s_n) = log q(z_i | s_n)
@@ -284,6 +292,7 @@ def score_samples(
     for start in range(0, len(test), SCORE_CHUNK):
         rows = test[start : start + SCORE_CHUNK]
         terms = fitted.log_prob_terms(standardised(rows), u[rows])
+        terms = posterior_fit.mix_uniform(terms, weight)
         log_q[start : start + len(rows)] = terms.sum(axis=1) - h_z
         coordinate_sums += terms.sum(axis=0)
         if progress is not None:
@@ -306,6 +315,7 @@ def score_samples(
         test_index=test,
         test_log_q=log_q,
         blend_colours=colours,
+        uniform_weight=weight,
     )
 
 
@@ -374,6 +384,28 @@ def split_indices(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray
     n_train = int(round(SPLIT[0] * n))
     n_valid = int(round(SPLIT[1] * n))
     return order[:n_train], order[n_train : n_train + n_valid], order[n_train + n_valid :]
+
+
+def input_standardisation(
+    x: np.ndarray, image_shape: tuple[int, int, int] | None, maps: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The mean and std that standardise the posterior's input, from the training rows ``x``:
+    :func:`standardisation`, but for images with ``maps`` blend maps (the last channels of
+    every pixel), which are read as they are (in [0, 1]), and their moments (the columns after
+    the image, masses first: :func:`opeb_cli.blend_maps.map_moments`), whose masses' std is
+    floored at a tenth of their mean: a sprite's mass is the same on nearly every image, and
+    the rare image where a blend misreads a pixel would otherwise stand hundreds of stds out
+    (measured on qr-nav: the fit read 2 nats lower)."""
+    mean, std = standardisation(x)
+    if image_shape is None or not maps:
+        return mean, std
+    pixels = math.prod(image_shape)
+    column = np.arange(x.shape[1])
+    mapped = (column < pixels) & (column % image_shape[2] >= image_shape[2] - maps)
+    mean, std = np.where(mapped, 0.0, mean), np.where(mapped, 1.0, std)
+    masses = slice(pixels, pixels + maps)
+    std[masses] = np.maximum(std[masses], 0.1 * np.abs(mean[masses]))
+    return mean.astype(np.float32), std.astype(np.float32)
 
 
 def standardisation(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

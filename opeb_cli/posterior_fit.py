@@ -20,7 +20,10 @@ owns everything of the posterior fit that is the same whatever framework runs it
   pixels (:func:`backends.core.with_image_statistics`; the image default does), and whose input
   may also hold each pixel's blend maps (``blend_maps``, :mod:`opeb_cli.blend_maps`: how much of
   a pure colour blended over one of its image's own most frequent colours makes it, computed
-  by :mod:`opeb_cli.evaluation` before the fit; the image default reads them);
+  by :mod:`opeb_cli.evaluation` before the fit; the image default reads them), and whose MLP
+  may also read each lit map's mass and centroid (``blend_moments``,
+  :func:`opeb_cli.blend_maps.map_moments`: columns after the image, which
+  :func:`backends.core.posterior_features` hands the head as they are; the image default does);
 - the posterior's family (``head``): a diagonal Gaussian, or (the default) the same Gaussian
   truncated to the cube ``[-1/2, 1/2]^d`` that ``u = z / l`` fills
   (:func:`backends.core.truncated_gaussian_log_prob`): a valid density on the skills' known
@@ -35,6 +38,9 @@ owns everything of the posterior fit that is the same whatever framework runs it
   in a row (after ``min_steps``) found nothing better; for images, optionally a second phase
   (``head_steps``, :func:`refine_head`) that trains the MLP head alone on the features of the
   encoder frozen at the kept parameters;
+- optionally (``uniform_mix`` > 0) the posterior scored as each coordinate's mixture with the
+  uniform density on the box, its weight chosen on the validation split
+  (:func:`choose_uniform_weight`; the image default does);
 - optionally (``ema`` > 0) an exponential moving average of the weights (Polyak averaging), with
   the per-step decays of :func:`ema_decays`: the average, not the weights, is what the
   validation checks score, what is kept and what scores the held-out split; the optimiser's
@@ -63,6 +69,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 MAX_PALETTE = 8  # the most palette colours a fit's blend maps may read against
+UNIFORM_CANDIDATES = 4  # the weights of a uniform mixture tried besides 0 (uniform_mix)
 
 STREAM_TAG = 0x0E7A2  # the posterior fit's NumPy stream, apart from the protocol's sampling
 
@@ -120,6 +127,15 @@ class FitSettings:
     # this many most frequent colours (:mod:`opeb_cli.blend_maps`), extra channels beside the
     # pixels; 0: none
     blend_maps: int = 0
+    # images with blend maps only: 1, the MLP head also reads each lit map's mass and linear
+    # centroid (:func:`opeb_cli.blend_maps.map_moments`) beside the encoders' features; 0: not
+    blend_moments: int = 0
+    # above 0: after the fit, each coordinate's posterior becomes the mixture (1 - w) q + w U of
+    # itself and the uniform density U on the skills' box, the weight w chosen on the
+    # validation split among 0 and uniform_mix x 10^-k, k < UNIFORM_CANDIDATES
+    # (:func:`choose_uniform_weight`): a valid density still, whose log is never below log w
+    # where the fitted posterior is sure and wrong; 0: the posterior as fitted
+    uniform_mix: float = 0.0
 
     def replace(self, **changes: Any) -> FitSettings:
         """A copy with ``changes``; the name gets a ``*`` when anything changed."""
@@ -183,22 +199,20 @@ POLYAK = SHORT.replace(
 DEFAULT = POLYAK.replace(
     name="default", head="truncated", gaussian_start=0.5, max_steps=5000, min_steps=3800
 )
-# The default, images: the truncated head as for flat observations, reading each image through
-# the pointwise encoder and a keypoint one (a 3x3 convolution, two 1x1; each last map's soft-argmax
-# position and peak) side by side: either alone read lower on one of the two image tasks. Both
-# encoders also read each image standardised by its own pixels (image_statistics), which read
-# 0.1 to 0.4 nats more on qr-nav checkpoints and 0.9 to 1.2 on a qr-pick-place one, and every
-# pixel as pure colours blended over one of its image's two most frequent colours (blend_maps:
-# opeb_cli.blend_maps), which read 1.5 nats more over five qr-nav seeds and 4.1 more over five
-# qr-pick-place ones, within 0.1 and 0.6 of the same fit on the rollouts' true positions.
-# 2,000 steps of 128 at 6e-3 (0.06 to 0.46 nats more than 4e-3 on four checkpoints with the
-# maps), validated every 250, then 4,000 steps of the head alone on the
-# frozen encoders' features (about a fifth of a full step each; 0.11 and 0.26 nats more when
-# measured). Each map's learned scale, starting at 4, read 0.17 more on average over five
-# qr-pick-place checkpoints (-0.27 to +0.67 each) and 0.06 more on a qr-nav one. Not converged:
-# 5,000 joint steps read 0.19 and 0.12 nats more (docs/evaluation.md, "Each pixel as a blend").
-DEFAULT_IMAGES = SHORT_IMAGES.replace(
-    name="default",
+# The image fit before the maps' moments (`maps`): the truncated head as for flat observations,
+# reading each image through the pointwise encoder and a keypoint one (a 3x3 convolution, two
+# 1x1; each last map's soft-argmax position and peak) side by side: either alone read lower on
+# one of the two image tasks. Both encoders also read each image standardised by its own pixels
+# (image_statistics), which read 0.1 to 0.4 nats more on qr-nav checkpoints and 0.9 to 1.2 on a
+# qr-pick-place one, and every pixel as pure colours blended over one of its image's two most
+# frequent colours (blend_maps: opeb_cli.blend_maps), which read 1.5 nats more over five qr-nav
+# seeds and 4.1 more over five qr-pick-place ones. 2,000 steps of 128 at 6e-3 (0.06 to 0.46 nats
+# more than 4e-3 on four checkpoints with the maps), validated every 250, then 4,000 steps of the
+# head alone on the frozen encoders' features (about a fifth of a full step each; 0.11 and 0.26
+# nats more when measured). Each map's learned scale, starting at 4, read 0.17 more on average
+# over five qr-pick-place checkpoints (-0.27 to +0.67 each) and 0.06 more on a qr-nav one.
+MAPS_IMAGES = SHORT_IMAGES.replace(
+    name="maps",
     head="truncated",
     gaussian_start=0.5,
     encoder="both",
@@ -213,8 +227,19 @@ DEFAULT_IMAGES = SHORT_IMAGES.replace(
     image_statistics=1,
     blend_maps=2,
 )
+# The default, images: `maps` whose head also reads each lit map's mass and linear centroid
+# (blend_moments: a sprite's exact position), through the pointwise encoder alone (three 1x1
+# layers of encoder_channels; the keypoint one's 3x3 layer is what cost the time): 0.09 to 0.21
+# nats more than `maps` over five qr-nav seeds and 0.37 to 0.65 over five qr-pick-place ones,
+# in about 0.6 of its time. Scored as a mixture with the uniform density (uniform_mix: a
+# posterior sure and wrong on a rare image read one held-out sample at -413 nats), which lets
+# the head phase take 8,000 steps (+0.03 and +0.24 on two checkpoints; without the mixture
+# 16,000 read lower, its low tail growing). docs/evaluation.md, "The maps' moments".
+DEFAULT_IMAGES = MAPS_IMAGES.replace(
+    name="default", encoder="pointwise", blend_moments=1, uniform_mix=0.01, head_steps=8000
+)
 # the image default before the blend maps, whose encoders learn to read the pixels alone
-PIXELS_IMAGES = DEFAULT_IMAGES.replace(name="pixels", blend_maps=0, learning_rate=4e-3)
+PIXELS_IMAGES = MAPS_IMAGES.replace(name="pixels", blend_maps=0, learning_rate=4e-3)
 # the image default before each image's statistics (and with 3,000 joint steps): the fit of
 # the figures of earlier versions, kept so that they can be reproduced and compared
 PLAIN_IMAGES = PIXELS_IMAGES.replace(
@@ -224,8 +249,8 @@ PLAIN_IMAGES = PIXELS_IMAGES.replace(
 LONG_IMAGES = DEFAULT_IMAGES.replace(name="long", max_steps=5000, min_steps=3800, eval_every=100)
 FITS = {"default": DEFAULT, "legacy": LEGACY, "polyak": POLYAK, "short": SHORT}
 IMAGE_FITS = {
-    "default": DEFAULT_IMAGES, "legacy": LEGACY, "long": LONG_IMAGES, "pixels": PIXELS_IMAGES,
-    "plain": PLAIN_IMAGES, "short": SHORT_IMAGES,
+    "default": DEFAULT_IMAGES, "legacy": LEGACY, "long": LONG_IMAGES, "maps": MAPS_IMAGES,
+    "pixels": PIXELS_IMAGES, "plain": PLAIN_IMAGES, "short": SHORT_IMAGES,
 }
 
 
@@ -287,13 +312,20 @@ def _override(settings: FitSettings, item: str) -> tuple[str, Any]:
             value, ok = text, text in _CHOICES.get(key, (text,))
         elif isinstance(current, int):
             value = int(text)
-            zero = ("patience", "warmup", "head_steps", "image_statistics", "blend_maps")
-            top = {"image_statistics": 2, "blend_maps": MAX_PALETTE}.get(key, value)
+            zero = (
+                "patience", "warmup", "head_steps", "image_statistics", "blend_maps",
+                "blend_moments",
+            )
+            top = {"image_statistics": 2, "blend_maps": MAX_PALETTE, "blend_moments": 1}.get(
+                key, value
+            )
             ok = (0 if key in zero else 1) <= value <= top
         else:
             value = float(text)
             # fractions of a schedule or a moving average's decay: at most 1 (the decay below 1)
-            top = {"gaussian_start": 1.0, "final_fraction": 1.0, "ema": 0.999999}.get(key, math.inf)
+            top = {
+                "gaussian_start": 1.0, "final_fraction": 1.0, "ema": 0.999999, "uniform_mix": 0.5
+            }.get(key, math.inf)
             ok = math.isfinite(value) and 0.0 <= value <= top
     except ValueError:
         ok = False
@@ -456,10 +488,11 @@ def head_features(
     (``2 x C`` coordinates for ``pointwise``; ``3 x C`` coordinates and peaks for ``keypoints``)."""
     if image_shape is None:
         return x_dim
+    extra = x_dim - math.prod(image_shape)  # columns after the image, read as they are
     if settings.encoder == "both":
-        return 2 * POINTWISE_CHANNELS[-1] + 3 * settings.encoder_channels[-1]
+        return 2 * POINTWISE_CHANNELS[-1] + 3 * settings.encoder_channels[-1] + extra
     per_map = 3 if settings.encoder == "keypoints" else 2
-    return per_map * settings.encoder_channels[-1]
+    return per_map * settings.encoder_channels[-1] + extra
 
 
 def fit(
@@ -607,6 +640,33 @@ class FrozenEncoder:
     def log_prob_terms(self, params: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         features = encode(self._encoder, self._encoder_params, x)
         return self._head.log_prob_terms(params, features, u)
+
+
+def uniform_candidates(largest: float) -> list[float]:
+    """The weights :func:`choose_uniform_weight` tries: 0, then ``largest`` and its tenths down
+    to ``largest x 10^-(UNIFORM_CANDIDATES - 1)``; only 0 when ``largest`` is 0."""
+    if largest <= 0.0:
+        return [0.0]
+    return [0.0, *(largest * 10.0**-k for k in range(UNIFORM_CANDIDATES))]
+
+
+def mix_uniform(terms: np.ndarray, weight: float) -> np.ndarray:
+    """Per sample and coordinate ``[n, d]``, the log-density terms of ``(1 - w) q + w U`` from
+    those of ``q`` (``log q(u_i | x)``); ``U`` is the uniform density on ``[-1/2, 1/2]``, 1 there.
+    A mixture of two densities is a density, so the bound stays a bound."""
+    if weight <= 0.0:
+        return terms
+    return np.logaddexp(math.log1p(-weight) + terms, math.log(weight))
+
+
+def choose_uniform_weight(valid_terms: np.ndarray, largest: float) -> float:
+    """The weight of :func:`uniform_candidates` whose mixture has the best mean validation
+    log-likelihood (the first of equals, so 0 when mixing gains nothing)."""
+    scores = [
+        float(np.mean(np.sum(mix_uniform(valid_terms, w), axis=1)))
+        for w in uniform_candidates(largest)
+    ]
+    return uniform_candidates(largest)[int(np.argmax(scores))]
 
 
 def truncation_weights(steps: int, settings: FitSettings = DEFAULT) -> np.ndarray:

@@ -238,7 +238,8 @@ def test_eval_json_prints_exactly_one_object(runner, make_checkpoint, monkeypatc
         "nats", "stderr", "exp_nats", "h_z", "h_z_given_sn", "nats_per_coordinate",
         "skills_executed",
         "primitive_steps", "train_seconds", "backend", "eval_backend", "devices", "env", "seed",
-        "samples", "checkpoint", "fit", "fit_steps", "best_step", "blend_colours", "provenance",
+        "samples", "checkpoint", "fit", "fit_steps", "best_step", "blend_colours",
+        "uniform_weight", "provenance",
     }
     assert (report["seed"], report["skills_executed"], report["train_seconds"]) == (3, 192, 1.5)
 

@@ -235,7 +235,7 @@ def test_the_default_fit_is_polyak_truncated_to_the_skill_cube() -> None:
         head="gaussian", gaussian_start=0.0, max_steps=6000, min_steps=4500, name="polyak"
     ) == polyak
     images = posterior_fit.get_fit("default", images=True)
-    assert (images.head, images.encoder) == ("truncated", "both")
+    assert (images.head, images.encoder, images.blend_moments) == ("truncated", "pointwise", 1)
     assert posterior_fit.get_fit("legacy", images=True).head == "gaussian"
 
 
@@ -262,8 +262,9 @@ def test_a_fit_text_changes_settings_of_a_named_fit_and_names_itself() -> None:
         ("default:learning_rate=nan", "bad value 'nan'"),
         ("default:gaussian_start=1.5", "bad value '1.5'"),
         ("default:hidden=256/0", "bad value '256/0'"),
-        ("default:encoder_kernels=3/5/1", "encoder_kernels must be 1 or 3"),
-        ("default:encoder_channels=16/16", "one per layer"),
+        ("maps:encoder_kernels=3/5/1", "encoder_kernels must be 1 or 3"),
+        ("maps:encoder_channels=16/16", "one per layer"),
+        ("default:encoder=keypoints,encoder_channels=16/16", "one per layer"),
         ("default:image_statistics=3", "bad value '3'"),
         ("fastest:max_steps=10", "unknown fit 'fastest'"),
     ],

@@ -109,8 +109,9 @@ def bright_pixel_images(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 def test_refining_the_head_raises_a_short_image_fit(backend: str) -> None:
     z, images = bright_pixel_images(2_000, seed=3)
     # 60 steps leave the head far from its best on the encoder they reach (measured: JAX 3.16
-    # nats, 4.53 after the head phase)
-    short = posterior_fit.DEFAULT_IMAGES.replace(
+    # nats, 4.53 after the head phase; both encoders, the image fit before the maps' moments,
+    # whose pointwise encoder alone places the pixel well enough in 60 steps: 3.37, 3.27 after)
+    short = posterior_fit.MAPS_IMAGES.replace(
         max_steps=60, min_steps=60, eval_every=20, head_steps=0
     )
     results = [

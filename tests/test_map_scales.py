@@ -20,7 +20,8 @@ SHAPE = (13, 13, 3)
 
 
 def _params(map_scale: float) -> dict[str, posterior_fit.Layers]:
-    settings = posterior_fit.DEFAULT_IMAGES.replace(map_scale=map_scale)
+    # both encoders side by side (the image fit before the maps' moments), each with its scales
+    settings = posterior_fit.MAPS_IMAGES.replace(map_scale=map_scale)
     features = posterior_fit.head_features(507, SHAPE, settings)
     return posterior_fit.initial_params(np.random.default_rng(3), features, 2, SHAPE, settings)
 
@@ -77,7 +78,7 @@ def test_the_fit_learns_the_scales(backend: str) -> None:
     rng = np.random.default_rng(1)
     z = rng.uniform(-0.5, 0.5, (300, 2)).astype(np.float32)
     x = rng.uniform(0, 1, (300, 507)).astype(np.float32)
-    settings = posterior_fit.DEFAULT_IMAGES.replace(
+    settings = posterior_fit.MAPS_IMAGES.replace(
         max_steps=40, min_steps=40, eval_every=20, head_steps=0
     )
     fitted = fitter.fit_posterior((x[:200], z[:200]), (x[200:], z[200:]), 0, settings, SHAPE)

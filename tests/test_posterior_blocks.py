@@ -18,7 +18,7 @@ ROWS = 2 * posterior_fit.ENCODE_BLOCK + 37  # two whole blocks and a short one
 
 
 def _setup() -> tuple[dict, np.ndarray, np.ndarray, posterior_fit.FitSettings]:
-    settings = posterior_fit.DEFAULT_IMAGES
+    settings = posterior_fit.MAPS_IMAGES  # both encoders side by side
     rng = np.random.default_rng(5)
     features = posterior_fit.head_features(507, SHAPE, settings)
     params = posterior_fit.initial_params(rng, features, 2, SHAPE, settings)
