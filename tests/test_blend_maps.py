@@ -17,7 +17,8 @@ from opeb_cli import blend_maps, evaluation, posterior_fit
 WHITE, BLACK = 7, 0  # the corners' order: black first, white last
 
 
-def _backgrounds(n: int, seed: int) -> np.ndarray:
+def qr_backgrounds(n: int, seed: int) -> np.ndarray:
+    """``n`` QR-task backgrounds: a random pattern of two random colours each."""
     rng = np.random.default_rng(seed)
     noise = {
         "pattern": rng.uniform(0, 1, (n, 13, 13)),
@@ -38,7 +39,7 @@ def test_the_palette_is_each_images_most_frequent_colours_in_order() -> None:
 def test_the_white_map_is_the_agents_bilinear_weights_on_any_background() -> None:
     rng = np.random.default_rng(3)
     position = rng.uniform(-1, 1, (64, 2)).astype(np.float32)
-    image = qr_code.draw_agent(_backgrounds(64, 4), position).reshape(64, 169, 3)
+    image = qr_code.draw_agent(qr_backgrounds(64, 4), position).reshape(64, 169, 3)
     maps = blend_maps.blend_maps(image, 2)
     weights = qr_code.bilinear_weights(position).reshape(64, 169)
     assert maps.shape == (64, 169, 8)
@@ -51,7 +52,7 @@ def test_the_black_map_reads_the_object_and_the_white_one_the_agent() -> None:
     rng = np.random.default_rng(5)
     agent = rng.uniform(-1, -0.2, (32, 2)).astype(np.float32)
     thing = rng.uniform(0.2, 1, (32, 2)).astype(np.float32)  # apart, so neither covers the other
-    image = qr_code.draw_agent(qr_code.draw_object(_backgrounds(32, 6), thing), agent)
+    image = qr_code.draw_agent(qr_code.draw_object(qr_backgrounds(32, 6), thing), agent)
     maps = blend_maps.blend_maps(image.reshape(32, 169, 3), 2)
     for corner, where in ((WHITE, agent), (BLACK, thing)):
         weights = qr_code.bilinear_weights(where).reshape(32, 169)
@@ -65,7 +66,7 @@ def test_each_image_is_read_alone_whatever_the_batch_and_its_chunks(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     position = np.random.default_rng(7).uniform(-1, 1, (20, 2)).astype(np.float32)
-    image = qr_code.draw_agent(_backgrounds(20, 8), position).reshape(20, 169, 3)
+    image = qr_code.draw_agent(qr_backgrounds(20, 8), position).reshape(20, 169, 3)
     whole = blend_maps.blend_maps(image, 2)
     order = np.random.default_rng(9).permutation(20)
     np.testing.assert_array_equal(blend_maps.blend_maps(image[order], 2), whole[order])
@@ -78,7 +79,7 @@ def test_each_image_is_read_alone_whatever_the_batch_and_its_chunks(
 
 def test_the_active_maps_join_each_pixels_channels() -> None:
     position = np.zeros((5, 2), np.float32)
-    flat = qr_code.flatten(qr_code.draw_agent(_backgrounds(5, 10), position))
+    flat = qr_code.flatten(qr_code.draw_agent(qr_backgrounds(5, 10), position))
     joined, shape, colours = blend_maps.with_blend_maps(flat, (13, 13, 3), 2)
     # only the white map lights up: the agent's
     assert colours == [[1.0, 1.0, 1.0]]
@@ -94,11 +95,11 @@ def test_maps_that_rarely_light_up_are_not_read() -> None:
     rng = np.random.default_rng(13)
     agent = rng.uniform(-1, 1, (40, 2)).astype(np.float32)
     thing = rng.uniform(-1, 1, (40, 2)).astype(np.float32)
-    both = qr_code.draw_agent(qr_code.draw_object(_backgrounds(40, 14), thing), agent)
+    both = qr_code.draw_agent(qr_code.draw_object(qr_backgrounds(40, 14), thing), agent)
     _, shape, colours = blend_maps.with_blend_maps(qr_code.flatten(both), (13, 13, 3), 2)
     assert colours == [[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]] and shape == (13, 13, 5)
     # the rows that choose: images of the agent alone keep only its map
-    alone = qr_code.flatten(qr_code.draw_agent(_backgrounds(40, 15), agent))
+    alone = qr_code.flatten(qr_code.draw_agent(qr_backgrounds(40, 15), agent))
     mixed = np.concatenate([qr_code.flatten(both), alone])
     _, _, chosen = blend_maps.with_blend_maps(mixed, (13, 13, 3), 2, np.arange(40, 80))
     assert chosen == [[1.0, 1.0, 1.0]]
@@ -139,7 +140,7 @@ def test_an_image_fit_reads_the_maps_and_says_so() -> None:
     n = 600
     z = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
     where = np.clip(0.8 * z + 0.05 * rng.standard_normal((n, 2)), -1, 1).astype(np.float32)
-    flat = qr_code.flatten(qr_code.draw_agent(_backgrounds(n, 12), where))
+    flat = qr_code.flatten(qr_code.draw_agent(qr_backgrounds(n, 12), where))
     fit = "default:blend_maps=2,max_steps=60,min_steps=60,head_steps=0,eval_every=30"
     seen: list[str] = []
     result = evaluation.score_samples(

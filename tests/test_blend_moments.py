@@ -14,22 +14,14 @@ import pytest
 from backends import core
 from environments import qr_code
 from opeb_cli import blend_maps, evaluation, posterior_fit
+from tests.test_blend_maps import qr_backgrounds
 
 SHAPE = (13, 13, 3)
 
 
-def _backgrounds(n: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    noise = {
-        "pattern": rng.uniform(0, 1, (n, 13, 13)),
-        "colours": rng.uniform(0, 1, (n, 2, 3)),
-    }
-    return qr_code.background(noise, np.float32)
-
-
 def _agent_images(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     position = np.random.default_rng(seed).uniform(-1, 1, (n, 2)).astype(np.float32)
-    return position, qr_code.flatten(qr_code.draw_agent(_backgrounds(n, seed + 1), position))
+    return position, qr_code.flatten(qr_code.draw_agent(qr_backgrounds(n, seed + 1), position))
 
 
 def test_the_white_maps_centroid_is_the_agents_position_and_its_mass_one_pixel() -> None:
@@ -88,7 +80,7 @@ def _moving_agent(n: int, seed: int, noise: float = 0.05) -> tuple[np.ndarray, n
     rng = np.random.default_rng(seed)
     z = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
     where = np.clip(0.8 * z + noise * rng.standard_normal((n, 2)), -1, 1).astype(np.float32)
-    return z, qr_code.flatten(qr_code.draw_agent(_backgrounds(n, seed + 1), where))
+    return z, qr_code.flatten(qr_code.draw_agent(qr_backgrounds(n, seed + 1), where))
 
 
 def test_a_short_image_fit_reads_the_agent_from_the_moments() -> None:
