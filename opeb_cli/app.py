@@ -643,7 +643,9 @@ def _open_skillset(path: Path) -> tuple[Checkpoint, Skillset, Path]:
 
 def _fit_words(result: Any) -> str:
     name = result.fit.get("name", "unknown")
-    return f"{name}: {result.fit_steps:,} steps, kept step {result.best_step:,}"
+    words = f"{name}: {result.fit_steps:,} steps, kept step {result.best_step:,}"
+    weight = getattr(result, "uniform_weight", 0.0)
+    return f"{words}, mixed with the uniform at {weight:g}" if weight else words
 
 
 def _number(value: Any) -> str:

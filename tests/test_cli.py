@@ -341,3 +341,20 @@ def test_smoke_preset_trains_and_evaluates_with_the_real_jax_backend(
     assert np.isfinite(report["nats"]) and report["skills_executed"] == (
         24 * SMOKE_CONFIG.interaction.skills_per_phase
     )
+
+
+def test_eval_says_when_the_posterior_was_scored_mixed_with_the_uniform(
+    runner, make_checkpoint, monkeypatch
+) -> None:
+    import dataclasses
+
+    def mixed(z: np.ndarray, *args, **kwargs) -> evaluation.EvalResult:
+        return dataclasses.replace(fake_result(len(z)), uniform_weight=0.001)
+
+    monkeypatch.setattr(evaluation, "score_samples", mixed)
+    path = make_checkpoint()
+    table = runner.invoke(app, ["eval", str(path.parent)])
+    assert table.exit_code == 0, table.output
+    assert "uniform at 0.001" in " ".join(table.output.split())
+    report = json.loads(runner.invoke(app, ["eval", str(path.parent), "--json"]).stdout)
+    assert report["uniform_weight"] == 0.001
