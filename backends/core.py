@@ -268,11 +268,20 @@ def spatial_soft_argmax(
     weights = xp.exp(shifted)
     weights = weights / xp.sum(weights, axis=1, keepdims=True)
     where = device(maps)  # a GPU tensor's grid must be made on its GPU (None under jax.jit)
-    xs = xp.linspace(-1.0, 1.0, cols, dtype=maps.dtype, device=where)
-    ys = xp.linspace(-1.0, 1.0, rows, dtype=maps.dtype, device=where)
-    grid_x = xp.reshape(xp.broadcast_to(xs[None, :], (rows, cols)), (1, rows * cols, 1))
-    grid_y = xp.reshape(xp.broadcast_to(ys[:, None], (rows, cols)), (1, rows * cols, 1))
+    grids = pixel_grid(xp, rows, cols, maps.dtype, where)
+    grid_x, grid_y = (xp.reshape(grid, (1, rows * cols, 1)) for grid in grids)
     return xp.concat([xp.sum(weights * grid_x, axis=1), xp.sum(weights * grid_y, axis=1)], axis=-1)
+
+
+def pixel_grid(xp: Any, rows: int, cols: int, dtype: Any, where: Any = None) -> tuple[Array, Array]:
+    """Each pixel's column and row coordinates in [-1, 1], flat row-major ``[rows * cols]``
+    each: the grid of :func:`spatial_soft_argmax` (and of the blend maps' centroids,
+    :func:`opeb_cli.blend_maps.map_moments`)."""
+    xs = xp.linspace(-1.0, 1.0, cols, dtype=dtype, device=where)
+    ys = xp.linspace(-1.0, 1.0, rows, dtype=dtype, device=where)
+    grid_x = xp.reshape(xp.broadcast_to(xs[None, :], (rows, cols)), (rows * cols,))
+    grid_y = xp.reshape(xp.broadcast_to(ys[:, None], (rows, cols)), (rows * cols,))
+    return grid_x, grid_y
 
 
 def pixel_encoder_apply(

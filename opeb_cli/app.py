@@ -644,7 +644,7 @@ def _open_skillset(path: Path) -> tuple[Checkpoint, Skillset, Path]:
 def _fit_words(result: Any) -> str:
     name = result.fit.get("name", "unknown")
     words = f"{name}: {result.fit_steps:,} steps, kept step {result.best_step:,}"
-    weight = getattr(result, "uniform_weight", 0.0)
+    weight = result.uniform_weight
     return f"{words}, mixed with the uniform at {weight:g}" if weight else words
 
 

@@ -32,6 +32,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from backends.core import pixel_grid
+
 TOLERANCE = 0.02  # the largest colour residual a blend may leave and still be read (per pixel)
 MAX_CHANNELS = 3  # 2^C maps: the RGB (or grey) cube's corners
 QUANTUM = 1023  # colours equal after rounding to 1/1023 per channel count as one
@@ -170,15 +172,13 @@ def with_blend_maps(
 
 def map_moments(joined: np.ndarray, image_shape: tuple[int, int, int], maps: int) -> np.ndarray:
     """Per image, each of the last ``maps`` channels' mass (its mean over the pixels) and linear
-    centroid (column, then row, in [-1, 1] as :func:`backends.core.spatial_soft_argmax`'s grid;
+    centroid (column, then row, in [-1, 1] on :func:`backends.core.pixel_grid`, the soft-argmax's;
     0 where the map is dark): ``[n, 3 maps]``, masses first. A sprite of a pure colour drawn
     with bilinear weights has its map's centroid at its position."""
     rows, cols, channels = image_shape
     images = np.asarray(joined, np.float32).reshape(len(joined), rows * cols, channels)
     weights = images[:, :, channels - maps :]  # [n, pixels, maps]
-    ys, xs = np.divmod(np.arange(rows * cols), cols)
-    grid_x = np.linspace(-1.0, 1.0, cols, dtype=np.float32)[xs]
-    grid_y = np.linspace(-1.0, 1.0, rows, dtype=np.float32)[ys]
+    grid_x, grid_y = pixel_grid(np, rows, cols, np.float32)
     mass = weights.sum(axis=1)
     safe = np.maximum(mass, 1e-6)
     centre_x = np.einsum("npk,p->nk", weights, grid_x) / safe

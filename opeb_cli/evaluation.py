@@ -280,8 +280,7 @@ def score_samples(
     weight = 0.0
     if settings.uniform_mix > 0.0:  # the uniform mixture's weight, chosen on validation
         valid_terms = np.concatenate([
-            fitted.log_prob_terms(standardised(rows), u[rows])
-            for rows in np.array_split(valid, -(-len(valid) // SCORE_CHUNK))
+            fitted.log_prob_terms(standardised(rows), u[rows]) for rows in _chunks(valid)
         ])
         weight = posterior_fit.choose_uniform_weight(valid_terms, settings.uniform_mix)
     h_z = skill_dim * math.log(side)
@@ -289,14 +288,15 @@ def score_samples(
     # log q(u | s_n) is the sum of its coordinates' terms log q(u_i | s_n) = log q(z_i | s_n)
     # + log l: one pass gives both the nats and each coordinate's share of them
     coordinate_sums = np.zeros(skill_dim, np.float64)
-    for start in range(0, len(test), SCORE_CHUNK):
-        rows = test[start : start + SCORE_CHUNK]
+    done = 0
+    for rows in _chunks(test):
         terms = fitted.log_prob_terms(standardised(rows), u[rows])
         terms = posterior_fit.mix_uniform(terms, weight)
-        log_q[start : start + len(rows)] = terms.sum(axis=1) - h_z
+        log_q[done : done + len(rows)] = terms.sum(axis=1) - h_z
         coordinate_sums += terms.sum(axis=0)
+        done += len(rows)
         if progress is not None:
-            progress("score", start + len(rows), len(test))
+            progress("score", done, len(test))
     per_sample = h_z + log_q
     nats = float(np.mean(per_sample))
     return EvalResult(
@@ -317,6 +317,11 @@ def score_samples(
         blend_colours=colours,
         uniform_weight=weight,
     )
+
+
+def _chunks(rows: np.ndarray) -> list[np.ndarray]:
+    """``rows`` in runs of :data:`SCORE_CHUNK`, the posterior's log-density's one array shape."""
+    return [rows[start : start + SCORE_CHUNK] for start in range(0, len(rows), SCORE_CHUNK)]
 
 
 def _maps_progress(progress: Progress | None) -> Callable[[int, int], None] | None:

@@ -485,7 +485,9 @@ def head_features(
     x_dim: int, image_shape: tuple[int, int, int] | None, settings: FitSettings = DEFAULT
 ) -> int:
     """Width of the MLP's input: the flat observation, or the encoder's features per image
-    (``2 x C`` coordinates for ``pointwise``; ``3 x C`` coordinates and peaks for ``keypoints``)."""
+    (``2 x C`` coordinates for ``pointwise``; ``3 x C`` coordinates and peaks for ``keypoints``)
+    and any columns of ``x`` after the image (the blend maps' moments), which it reads as they
+    are (:func:`backends.core.posterior_features`)."""
     if image_shape is None:
         return x_dim
     extra = x_dim - math.prod(image_shape)  # columns after the image, read as they are
@@ -662,11 +664,9 @@ def mix_uniform(terms: np.ndarray, weight: float) -> np.ndarray:
 def choose_uniform_weight(valid_terms: np.ndarray, largest: float) -> float:
     """The weight of :func:`uniform_candidates` whose mixture has the best mean validation
     log-likelihood (the first of equals, so 0 when mixing gains nothing)."""
-    scores = [
-        float(np.mean(np.sum(mix_uniform(valid_terms, w), axis=1)))
-        for w in uniform_candidates(largest)
-    ]
-    return uniform_candidates(largest)[int(np.argmax(scores))]
+    candidates = uniform_candidates(largest)
+    scores = [float(np.mean(np.sum(mix_uniform(valid_terms, w), axis=1))) for w in candidates]
+    return candidates[int(np.argmax(scores))]
 
 
 def truncation_weights(steps: int, settings: FitSettings = DEFAULT) -> np.ndarray:
