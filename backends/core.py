@@ -573,6 +573,19 @@ def inner_actor(base: Array, slope: Array, log_side: Array, log_side_ref: float)
     return base + slope * (log_side - log_side_ref)
 
 
+def clip_to_norm(grads: Sequence[Array], max_norm: float) -> list[Array]:
+    """``grads`` scaled together by ``min(1, max_norm / |grads|)``, their joint Euclidean norm
+    held to at most ``max_norm`` (``policy.max_grad_norm``); ``max_norm`` 0 returns them as they
+    are."""
+    grads = list(grads)
+    if max_norm <= 0 or not grads:
+        return grads
+    xp = array_namespace(grads[0])
+    norm = xp.sqrt(sum(xp.sum(g * g) for g in grads))
+    factor = xp.minimum(1.0, max_norm / xp.maximum(norm, 1e-30))
+    return [g * factor for g in grads]
+
+
 def nlms_step(coef: Array, features: Array, targets: Array, lr: float) -> Array:
     """One normalised least-mean-squares step of the fit ``features @ coef ~ targets``.
 

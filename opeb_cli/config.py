@@ -163,6 +163,15 @@ class PolicyConfig(_Section):
             "gradient estimate over more steps before Adam scales it (docs/estimators.md)."
         ),
     )
+    max_grad_norm: float = Field(
+        0.0,
+        ge=0,
+        description=(
+            "Above 0: the gradient (or its estimate) on theta, and on the paper estimator's "
+            "f_lambda, is scaled down to at most this Euclidean norm before each step; with "
+            "optimizer: sgd a step then never exceeds lr x this (docs/estimators.md). 0: as it is."
+        ),
+    )
     steps_per_update: int = Field(
         5,
         ge=1,

@@ -152,9 +152,11 @@ def test_two_paper_updates_agree_with_jax(jax_paper) -> None:
 
 @pytest.mark.long
 def test_the_ablations_agree_with_jax_and_do_what_they_say() -> None:
-    """``paper.copies: rebuilt`` and ``paper.outer_critic: false`` together (one compile)."""
+    """``paper.copies: rebuilt`` and ``paper.outer_critic: false`` together (one compile), with
+    ``f_lambda``'s gradient held to a norm below its own (measured: 0.055)."""
     paper = PAPER.paper.model_copy(update={"copies": "rebuilt", "outer_critic": False})
-    jl, start = learner_with_replay(PAPER.model_copy(update={"paper": paper}))
+    policy = PAPER.policy.model_copy(update={"max_grad_norm": 0.03})
+    jl, start = learner_with_replay(PAPER.model_copy(update={"paper": paper, "policy": policy}))
     # copies that differ from the shared networks before the update
     start = {**start, "copies": jax.tree_util.tree_map(lambda x: x + 0.5, start["copies"])}
     jl.state = start

@@ -178,13 +178,17 @@ def jax_per_parameter_draws(learner, key, n_copies: int) -> dict:
 
 
 # Both with the replay KL's warm-up in Eq. 7 (its weight ramps over the updates compared);
-# pathwise's Adam on theta with a first-moment decay other than its default.
+# pathwise's Adam on theta with a first-moment decay other than its default. Each holds theta's
+# gradient to a norm that binds on the second update compared, not the first (measured: 0.106
+# then 0.143 for pathwise, 0.018 then 0.029 for per-parameter's estimate).
 PATHWISE = with_section(
-    with_section(tiny_config(), "policy", adam_beta1=0.8),
+    with_section(tiny_config(), "policy", adam_beta1=0.8, max_grad_norm=0.12),
     "reward", kl_estimator="one-sample", kl_warmup_steps=12, kl_warmup_start=0.2,
 )
 PER_PARAMETER = with_section(
-    with_section(tiny_config(estimator="per-parameter"), "policy", optimizer="sgd"),
+    with_section(
+        tiny_config(estimator="per-parameter"), "policy", optimizer="sgd", max_grad_norm=0.02
+    ),
     "reward", kl_critics=1, kl_warmup_steps=10, kl_warmup_start=0.3,
 )
 # An image task: the copies read the shared image encoders' features of the replay buffer (the

@@ -277,6 +277,10 @@ def make_update(problem, config: Config, mesh: sharding.CopiesMesh | None = None
         g_theta = g_lam["base"]  # the estimate of dR/dtheta the inner actor follows
         if not pc.l_conditioned:
             g_lam = {**g_lam, "slope": jnp.zeros_like(g_lam["slope"])}
+        leaves, tree = jax.tree_util.tree_flatten(g_lam)
+        g_lam = jax.tree_util.tree_unflatten(
+            tree, core.clip_to_norm(leaves, config.policy.max_grad_norm)
+        )
         neg = jax.tree_util.tree_map(jnp.negative, g_lam)
         updates, policy_state = policy_opt.update(neg, state["policy_opt"], lam)
         lam = optax.apply_updates(lam, updates)

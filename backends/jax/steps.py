@@ -171,7 +171,9 @@ def init_reward_opt_state(
 
 
 def descend_skillset(config, policy_opt, side_opt, state: dict, g_theta, g_side) -> dict:
-    """One optimiser step of ``theta`` and (when learned) ``log l`` along a loss gradient."""
+    """One optimiser step of ``theta`` and (when learned) ``log l`` along a loss gradient
+    (``theta``'s first held to ``policy.max_grad_norm``)."""
+    (g_theta,) = core.clip_to_norm([g_theta], config.policy.max_grad_norm)
     updates, policy_state = policy_opt.update(g_theta, state["policy_opt"], state["theta"])
     log_side, side_state = state["log_side"], state["side_opt"]
     if config.skill_side.learn:

@@ -443,8 +443,9 @@ class Paper:
         if not self.pc.l_conditioned:
             g_slope = torch.zeros_like(g_slope)
         old_slope = self.slope
+        step_base, step_slope = core.clip_to_norm([g_base, g_slope], self.rule.max_norm)
         (self.base, self.slope), self.policy_opt = optim.step(
-            self.rule.rule, [self.base, self.slope], [-g_base, -g_slope], self.policy_opt,
+            self.rule.rule, [self.base, self.slope], [-step_base, -step_slope], self.policy_opt,
             self.rule.policy, b1=self.rule.beta1,
         )
         theta_mid = self.f_lambda(self.base, self.slope, log_side)

@@ -186,6 +186,7 @@ class SkillsetRule:
     learn_side: bool
     bounds: tuple[float, float]
     beta1: float = optim.B1  # Adam's first-moment decay on theta (``policy.adam_beta1``)
+    max_norm: float = 0.0  # theta's gradient held to this norm first (``policy.max_grad_norm``)
 
     @classmethod
     def from_config(cls, config: Config, rule: str, steps_per_update: int) -> SkillsetRule:
@@ -198,6 +199,7 @@ class SkillsetRule:
             config.skill_side.learn,
             (math.log(config.skill_side.minimum), math.log(config.skill_side.maximum)),
             config.policy.adam_beta1,
+            config.policy.max_grad_norm,
         )
 
     def init(self, theta: torch.Tensor, log_side: torch.Tensor) -> tuple:
@@ -227,6 +229,7 @@ class SkillsetRule:
     def descend(self, theta, log_side, g_theta, g_side, opts):
         """One step along the loss gradients ``g_theta``, ``g_side``; returns the new values."""
         policy_opt, side_opt = opts
+        (g_theta,) = core.clip_to_norm([g_theta], self.max_norm)
         (theta,), policy_opt = optim.step(
             self.rule, [theta], [g_theta], policy_opt, self.policy, b1=self.beta1
         )
