@@ -116,6 +116,8 @@ class FitSettings:
     head_steps: int = 0
     head_learning_rate: float = 4e-3
     head_batch: int = 128
+    # the head phase's own moving average of the weights (as ``ema``; 0: none)
+    head_ema: float = 0.0
     # images only: each encoder map, before its soft-argmax and peak, is multiplied by a learned
     # factor exp(s), s starting at log(map_scale), so Adam sharpens a map by factors; 0: none
     map_scale: float = 0.0
@@ -324,7 +326,8 @@ def _override(settings: FitSettings, item: str) -> tuple[str, Any]:
             value = float(text)
             # fractions of a schedule or a moving average's decay: at most 1 (the decay below 1)
             top = {
-                "gaussian_start": 1.0, "final_fraction": 1.0, "ema": 0.999999, "uniform_mix": 0.5
+                "gaussian_start": 1.0, "final_fraction": 1.0, "ema": 0.999999, "head_ema": 0.999999,
+                "uniform_mix": 0.5,
             }.get(key, math.inf)
             ok = math.isfinite(value) and 0.0 <= value <= top
     except ValueError:
@@ -573,7 +576,8 @@ def _descend(
 
 def head_settings(settings: FitSettings) -> FitSettings:
     """The settings of :func:`refine_head`'s phase: the head's own step size, minibatch and
-    ``head_steps`` (all taken), the truncated (or Gaussian) loss throughout, no average."""
+    ``head_steps`` (all taken), the truncated (or Gaussian) loss throughout, the weights' average
+    of ``head_ema``."""
     return settings.replace(
         name=settings.name,
         learning_rate=settings.head_learning_rate,
@@ -581,7 +585,7 @@ def head_settings(settings: FitSettings) -> FitSettings:
         max_steps=settings.head_steps,
         min_steps=settings.head_steps,
         warmup=0,
-        ema=0.0,
+        ema=settings.head_ema,
         gaussian_start=0.0,
         head_steps=0,
     )
