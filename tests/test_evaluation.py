@@ -247,9 +247,17 @@ def test_a_fit_text_changes_settings_of_a_named_fit_and_names_itself() -> None:
     )
     # everything not named is the named fit's
     assert longer.replace(
-        max_steps=2000, min_steps=1500, hidden=(256, 256, 256), name="default"
+        max_steps=1500, min_steps=1100, hidden=(256, 256, 256), name="default"
     ) == posterior_fit.get_fit("default", images=True)
     assert posterior_fit.get_fit("legacy:", images=False) == posterior_fit.get_fit("legacy")
+
+
+def test_the_head_phase_averages_its_weights_only_when_asked() -> None:
+    images = posterior_fit.get_fit("default", images=True)
+    assert images.ema == 0.0 and posterior_fit.head_settings(images).ema == 0.0
+    averaged = posterior_fit.get_fit("default:head_ema=0.99", images=True)
+    phase = posterior_fit.head_settings(averaged)
+    assert (phase.ema, phase.max_steps, phase.batch) == (0.99, images.head_steps, images.head_batch)
 
 
 @pytest.mark.parametrize(
@@ -266,6 +274,7 @@ def test_a_fit_text_changes_settings_of_a_named_fit_and_names_itself() -> None:
         ("maps:encoder_channels=16/16", "one per layer"),
         ("default:encoder=keypoints,encoder_channels=16/16", "one per layer"),
         ("default:image_statistics=3", "bad value '3'"),
+        ("default:head_ema=1.0", "bad value '1.0'"),
         ("fastest:max_steps=10", "unknown fit 'fastest'"),
     ],
 )
