@@ -235,14 +235,14 @@ MAPS_IMAGES = SHORT_IMAGES.replace(
 # nats more than `maps` over five qr-nav seeds and 0.37 to 0.65 over five qr-pick-place ones,
 # in about 0.6 of its time. Scored as a mixture with the uniform density (uniform_mix: a
 # posterior sure and wrong on a rare image read one held-out sample at -413 nats), which lets
-# the head phase take 16,000 steps (8,000 read 0.11 and 0.13 less on two qr-pick-place
-# checkpoints; 32,000, 5,000 joint steps or a wider MLP read no more; without the mixture a
-# longer phase read lower, its low tail growing), paid for by 1,500 joint steps in place of
-# 2,000 (within 0.03 of 2,000 on three checkpoints; 1,000 read 0.04 less on qr-nav).
+# the head phase take 8,000 steps (+0.03 and +0.24 on two checkpoints; without the mixture
+# 16,000 read lower, its low tail growing). 16,000 head steps with 1,500 joint steps read 0.06 to
+# 0.13 more in JAX on four of five qr-pick-place seeds (0.08 less on the fifth), but 0.38 less
+# under torch on one (its validation peaking early), where this fit's backends agree within
+# 0.04: not adopted.
 # docs/evaluation.md, "The maps' moments" and "Is it converged?".
 DEFAULT_IMAGES = MAPS_IMAGES.replace(
-    name="default", encoder="pointwise", blend_moments=1, uniform_mix=0.01, head_steps=16000,
-    max_steps=1500, min_steps=1100,
+    name="default", encoder="pointwise", blend_moments=1, uniform_mix=0.01, head_steps=8000
 )
 # the image default before the blend maps, whose encoders learn to read the pixels alone
 PIXELS_IMAGES = MAPS_IMAGES.replace(name="pixels", blend_maps=0, learning_rate=4e-3)

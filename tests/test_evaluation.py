@@ -247,7 +247,7 @@ def test_a_fit_text_changes_settings_of_a_named_fit_and_names_itself() -> None:
     )
     # everything not named is the named fit's
     assert longer.replace(
-        max_steps=1500, min_steps=1100, hidden=(256, 256, 256), name="default"
+        max_steps=2000, min_steps=1500, hidden=(256, 256, 256), name="default"
     ) == posterior_fit.get_fit("default", images=True)
     assert posterior_fit.get_fit("legacy:", images=False) == posterior_fit.get_fit("legacy")
 
