@@ -21,7 +21,10 @@ step kept, and the fit's seconds (the posterior fit and the held-out scoring; th
 shared and printed once); then, for each fit, its nats minus the legacy fit's (else the first
 fit's) and the legacy fit's seconds over its own. ``--repeat N`` runs the fits N rounds,
 interleaved, and takes each fit's median seconds, so one slow moment of a shared machine does
-not decide a ratio. ``--json FILE`` also writes the rows.
+not decide a ratio. ``--fit-seeds K`` fits each fit K times on the same samples and split from
+different initial weights and minibatches and reports their mean and spread: a single fit of an
+image task can land a tenth of a nat or more from its mean, so convergence is judged on means
+(docs/evaluation.md). ``--json FILE`` also writes the rows.
 Not a test: minutes.
 """
 
@@ -43,6 +46,7 @@ from opeb_cli.checkpoint import load_checkpoint  # noqa: E402
 from opeb_cli.skillset import Skillset  # noqa: E402
 
 TRUTH = "truth:"  # a fit on the ground-truth positions (flat), not on the observations
+FIT_SEED_STRIDE = 1000  # fit seed k of evaluation seed s is s + FIT_SEED_STRIDE * k
 
 
 def parse_fit(text: str, images: bool) -> posterior_fit.FitSettings:
@@ -54,12 +58,21 @@ def parse_fit(text: str, images: bool) -> posterior_fit.FitSettings:
 
 
 def bench_checkpoint(
-    path: Path, fits: list[str], samples: int, seed: int, backend: str | None, repeat: int = 1
+    path: Path,
+    fits: list[str],
+    samples: int,
+    seed: int,
+    backend: str | None,
+    repeat: int = 1,
+    fit_seeds: int = 1,
 ) -> list[dict[str, Any]]:
     """One checkpoint: the samples once, then every fit on them; a row per fit. With
     ``repeat`` > 1 the fits run that many rounds, interleaved (each round every fit once, in
     order), and a row's seconds are the median over its rounds (a fit is deterministic: the
-    rounds repeat its nats and only re-measure its time)."""
+    rounds repeat its nats and only re-measure its time). With ``fit_seeds`` > 1 each fit runs
+    that many times on the same samples and split, its weights and minibatches drawn from fit
+    seeds ``seed + FIT_SEED_STRIDE * k`` (k = 0 is the evaluation's own fit); the row's nats are
+    their mean, with their standard deviation and each one."""
     checkpoint = load_checkpoint(path)
     skillset = Skillset.from_checkpoint(checkpoint)
     backend = backend or checkpoint.meta.get("backend") or "jax"
@@ -78,28 +91,43 @@ def bench_checkpoint(
     for round_index in range(repeat):
         for text, settings in chosen:
             on_truth = text.startswith(TRUTH)
-            started = time.perf_counter()
-            result = evaluation.score_samples(
-                data.z, data.truth if on_truth else data.s_n, data.l, env.skill_dim, seed,
-                fit=settings, image_shape=None if on_truth else env.image_shape,
-                backend=backend,
-            )
-            seconds = time.perf_counter() - started
             name = TRUTH + settings.name if on_truth else settings.name
-            row = rows.setdefault(name, {
-                "env": env.name, "checkpoint": str(path), "fit": name, "backend": backend,
-                "nats": result.nats, "stderr": result.stderr, "fit_steps": result.fit_steps,
-                "best_step": result.best_step, "rounds_seconds": [], "rollout_seconds": rollout,
-                "samples": samples, "updates": checkpoint.counters.get("updates"),
-            })
-            row["rounds_seconds"].append(seconds)
-            row["seconds"] = float(statistics.median(row["rounds_seconds"]))
-            label = f"{name:<28}" if repeat == 1 else f"{name:<24} r{round_index + 1}"
-            print(
-                f"  {label} {result.nats:7.3f} ± {result.stderr:.3f} nats  "
-                f"{result.fit_steps:5d} steps (kept {result.best_step:5d})  {seconds:7.1f} s",
-                flush=True,
-            )
+            for k in range(fit_seeds):
+                started = time.perf_counter()
+                result = evaluation.score_samples(
+                    data.z, data.truth if on_truth else data.s_n, data.l, env.skill_dim, seed,
+                    fit=settings, image_shape=None if on_truth else env.image_shape,
+                    backend=backend, fit_seed=seed + FIT_SEED_STRIDE * k,
+                )
+                seconds = time.perf_counter() - started
+                row = rows.setdefault(name, {
+                    "env": env.name, "checkpoint": str(path), "fit": name, "backend": backend,
+                    "nats": result.nats, "stderr": result.stderr, "fit_steps": result.fit_steps,
+                    "best_step": result.best_step, "rounds_seconds": [],
+                    "rollout_seconds": rollout, "samples": samples,
+                    "updates": checkpoint.counters.get("updates"), "fit_seed_nats": [],
+                })
+                if round_index == 0:
+                    row["fit_seed_nats"].append(result.nats)
+                row["rounds_seconds"].append(seconds)
+                row["seconds"] = float(statistics.median(row["rounds_seconds"]))
+                label = f"{name:<28}" if repeat == 1 else f"{name:<24} r{round_index + 1}"
+                if fit_seeds > 1:
+                    label = f"{name:<24} f{k}"
+                print(
+                    f"  {label} {result.nats:7.3f} ± {result.stderr:.3f} nats  "
+                    f"{result.fit_steps:5d} steps (kept {result.best_step:5d})  {seconds:7.1f} s",
+                    flush=True,
+                )
+            if fit_seeds > 1 and round_index == 0:
+                spread = row["fit_seed_nats"]
+                row["nats"] = float(statistics.mean(spread))
+                row["fit_seed_std"] = float(statistics.stdev(spread))
+                print(
+                    f"  {name:<28} {row['nats']:7.3f} mean over {fit_seeds} fit seeds, std "
+                    f"{row['fit_seed_std']:.3f} (lowest {min(spread):.3f})",
+                    flush=True,
+                )
     return list(rows.values())
 
 
@@ -133,7 +161,14 @@ def main(argv: list[str] | None = None) -> None:
         "--repeat", type=int, default=1,
         help="rounds of the fits, interleaved; a fit's seconds are its median over them",
     )
+    parser.add_argument(
+        "--fit-seeds", type=int, default=1,
+        help="fits per fit on the same samples and split, from different initial weights and "
+        "minibatches; a row's nats are their mean (the fit's own spread)",
+    )
     args = parser.parse_args(argv)
+    if args.fit_seeds < 1:
+        parser.error("--fit-seeds must be at least 1")
     for text in args.fits:  # refuse a fit of neither kind of observation before any rollout
         try:
             parse_fit(text, images=False)
@@ -142,7 +177,10 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for path in args.checkpoints:
         rows.extend(
-            bench_checkpoint(path, args.fits, args.samples, args.seed, args.backend, args.repeat)
+            bench_checkpoint(
+                path, args.fits, args.samples, args.seed, args.backend, args.repeat,
+                args.fit_seeds,
+            )
         )
         if args.json is not None:
             args.json.write_text(json.dumps(rows, indent=2) + "\n", "utf-8")

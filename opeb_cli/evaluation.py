@@ -230,12 +230,15 @@ def score_samples(
     image_shape: tuple[int, int, int] | None = None,
     backend: str = "jax",
     progress: Progress | None = None,
+    fit_seed: int | None = None,
 ) -> EvalResult:
     """``I^V = H(Z) + mean log q(z | s_n)`` on the held-out 20% of ``(z, s_n)``.
 
     ``side`` is the skill cube's ``l``; the posterior models ``u = z / l``, so
     ``log q(z | s_n) = log q(u | s_n) - d log l``. The split, the initial weights and the
-    minibatches all follow from ``seed``, so a seed gives the same nats on the same backend.
+    minibatches all follow from ``seed``, so a seed gives the same nats on the same backend;
+    ``fit_seed``, when given, draws the initial weights and minibatches instead (the same split),
+    which measures the fit's own spread.
     ``backend`` names the framework that fits the posterior (``jax`` or ``torch``), ``fit`` the
     fit's settings (a name of :data:`opeb_cli.posterior_fit.FITS`, or settings); ``steps``
     (the most steps, and the schedule's length; an image fit's head phase takes at most as many),
@@ -269,7 +272,7 @@ def score_samples(
     fitted = fitter.fit_posterior(
         (standardised(train), u[train]),
         (standardised(valid), u[valid]),
-        seed,
+        seed if fit_seed is None else fit_seed,
         settings,
         image_shape=image_shape,
         progress=fit_progress,
