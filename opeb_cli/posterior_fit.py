@@ -118,6 +118,11 @@ class FitSettings:
     head_batch: int = 128
     # the head phase's own moving average of the weights (as ``ema``; 0: none)
     head_ema: float = 0.0
+    # the head phase's steps of linear warm-up from a zero step size (its Adam state starts
+    # afresh, so its first steps at the peak size can throw the head off its kept weights)
+    head_warmup: int = 0
+    # the head phase's own decoupled weight decay (as ``weight_decay``)
+    head_weight_decay: float = 1e-4
     # images only: each encoder map, before its soft-argmax and peak, is multiplied by a learned
     # factor exp(s), s starting at log(map_scale), so Adam sharpens a map by factors; 0: none
     map_scale: float = 0.0
@@ -234,15 +239,25 @@ MAPS_IMAGES = SHORT_IMAGES.replace(
 # layers of encoder_channels; the keypoint one's 3x3 layer is what cost the time): 0.09 to 0.21
 # nats more than `maps` over five qr-nav seeds and 0.37 to 0.65 over five qr-pick-place ones,
 # in about 0.6 of its time. Scored as a mixture with the uniform density (uniform_mix: a
-# posterior sure and wrong on a rare image read one held-out sample at -413 nats), which lets
-# the head phase take 8,000 steps (+0.03 and +0.24 on two checkpoints; without the mixture
-# 16,000 read lower, its low tail growing). 16,000 head steps with 1,500 joint steps read 0.06 to
-# 0.13 more in JAX on four of five qr-pick-place seeds (0.08 less on the fifth), but 0.38 less
-# under torch on one (its validation peaking early), where this fit's backends agree within
-# 0.04: not adopted.
+# posterior sure and wrong on a rare image read one held-out sample at -413 nats). 1,500 joint
+# steps, then 16,000 head steps whose weights decay by 0.02 (head_weight_decay): without the
+# decay a head phase that long overfits on some fits (its validation score peaking early), so
+# one qr-pick-place checkpoint read 14.68 to 15.00 by the fit's seed; with it, 0.22 and 0.11
+# nats above the default before (2,000 joint and 8,000 undecayed head steps) on two
+# qr-pick-place checkpoints and the same on a qr-nav one, each a mean over fit seeds, and twice
+# the head steps, 3.3 times the joint steps or a 3 x 384 MLP read no higher (a decay of 0.05
+# read 0.04 lower on all three, 0.2 far lower). The default before is
+# `default:max_steps=2000,min_steps=1500,head_steps=8000,head_weight_decay=0.0001`.
 # docs/evaluation.md, "The maps' moments" and "Is it converged?".
 DEFAULT_IMAGES = MAPS_IMAGES.replace(
-    name="default", encoder="pointwise", blend_moments=1, uniform_mix=0.01, head_steps=8000
+    name="default",
+    encoder="pointwise",
+    blend_moments=1,
+    uniform_mix=0.01,
+    max_steps=1500,
+    min_steps=1100,
+    head_steps=16000,
+    head_weight_decay=0.02,
 )
 # the image default before the blend maps, whose encoders learn to read the pixels alone
 PIXELS_IMAGES = MAPS_IMAGES.replace(name="pixels", blend_maps=0, learning_rate=4e-3)
@@ -319,8 +334,8 @@ def _override(settings: FitSettings, item: str) -> tuple[str, Any]:
         elif isinstance(current, int):
             value = int(text)
             zero = (
-                "patience", "warmup", "head_steps", "image_statistics", "blend_maps",
-                "blend_moments",
+                "patience", "warmup", "head_steps", "head_warmup", "image_statistics",
+                "blend_maps", "blend_moments",
             )
             top = {"image_statistics": 2, "blend_maps": MAX_PALETTE, "blend_moments": 1}.get(
                 key, value
@@ -588,7 +603,8 @@ def head_settings(settings: FitSettings) -> FitSettings:
         batch=settings.head_batch,
         max_steps=settings.head_steps,
         min_steps=settings.head_steps,
-        warmup=0,
+        warmup=settings.head_warmup,
+        weight_decay=settings.head_weight_decay,
         ema=settings.head_ema,
         gaussian_start=0.0,
         head_steps=0,

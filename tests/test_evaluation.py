@@ -108,6 +108,20 @@ def test_summary_is_plain_json() -> None:
     assert result.test_log_q.shape == result.test_index.shape == (40,)
 
 
+def test_a_fit_seed_redraws_the_fit_alone() -> None:
+    samples = evaluation.collect_samples(HandMadeSkillset(side=1.0, spread=0.64), 600, seed=0)
+
+    def score(fit_seed: int | None) -> evaluation.EvalResult:
+        return evaluation.score_samples(
+            samples.z, samples.s_n, 1.0, 2, seed=3, steps=40, fit_seed=fit_seed
+        )
+
+    own, same, other = score(None), score(3), score(1003)
+    assert own.nats == same.nats  # the evaluation seed's own fit
+    np.testing.assert_array_equal(other.test_index, own.test_index)  # the same split
+    assert other.nats != own.nats  # other initial weights and minibatches
+
+
 def test_images_of_the_wrong_shape_are_refused() -> None:
     z = np.zeros((100, 2), dtype=np.float32)
     with pytest.raises(ValueError, match="507"):
@@ -247,7 +261,7 @@ def test_a_fit_text_changes_settings_of_a_named_fit_and_names_itself() -> None:
     )
     # everything not named is the named fit's
     assert longer.replace(
-        max_steps=2000, min_steps=1500, hidden=(256, 256, 256), name="default"
+        max_steps=1500, min_steps=1100, hidden=(256, 256, 256), name="default"
     ) == posterior_fit.get_fit("default", images=True)
     assert posterior_fit.get_fit("legacy:", images=False) == posterior_fit.get_fit("legacy")
 
@@ -258,6 +272,20 @@ def test_the_head_phase_averages_its_weights_only_when_asked() -> None:
     averaged = posterior_fit.get_fit("default:head_ema=0.99", images=True)
     phase = posterior_fit.head_settings(averaged)
     assert (phase.ema, phase.max_steps, phase.batch) == (0.99, images.head_steps, images.head_batch)
+
+
+def test_the_head_phase_warms_up_and_decays_its_weights_by_its_own_settings() -> None:
+    images = posterior_fit.get_fit("default", images=True)
+    plain = posterior_fit.head_settings(images)
+    assert plain.warmup == 0 and plain.weight_decay == images.head_weight_decay
+    chosen = posterior_fit.get_fit("default:head_warmup=100,head_weight_decay=0.05", images=True)
+    phase = posterior_fit.head_settings(chosen)
+    assert (phase.warmup, phase.weight_decay) == (100, 0.05)
+    assert chosen.weight_decay == images.weight_decay  # the joint phase keeps its own
+    rates = posterior_fit.learning_rates(phase.max_steps, phase)
+    assert rates[0] == pytest.approx(chosen.head_learning_rate / 100, rel=1e-5)
+    assert rates[99] == pytest.approx(chosen.head_learning_rate, rel=1e-5)
+    assert np.all(np.diff(rates[:100]) > 0) and np.all(np.diff(rates[100:]) <= 0)
 
 
 @pytest.mark.parametrize(
@@ -275,6 +303,8 @@ def test_the_head_phase_averages_its_weights_only_when_asked() -> None:
         ("default:encoder=keypoints,encoder_channels=16/16", "one per layer"),
         ("default:image_statistics=3", "bad value '3'"),
         ("default:head_ema=1.0", "bad value '1.0'"),
+        ("default:head_warmup=-1", "bad value '-1'"),
+        ("default:head_weight_decay=-0.1", "bad value '-0.1'"),
         ("fastest:max_steps=10", "unknown fit 'fastest'"),
     ],
 )
