@@ -595,7 +595,8 @@ def _descend(
 
 def head_settings(settings: FitSettings) -> FitSettings:
     """The settings of :func:`refine_head`'s phase: the head's own step size, minibatch and
-    ``head_steps`` (all taken), the truncated (or Gaussian) loss throughout, the weights' average
+    ``head_steps`` (all taken), its warm-up (``head_warmup``) and weight decay
+    (``head_weight_decay``), the truncated (or Gaussian) loss throughout, the weights' average
     of ``head_ema``."""
     return settings.replace(
         name=settings.name,
