@@ -111,9 +111,9 @@ def bench_checkpoint(
                     row["fit_seed_nats"].append(result.nats)
                 row["rounds_seconds"].append(seconds)
                 row["seconds"] = float(statistics.median(row["rounds_seconds"]))
-                label = f"{name:<28}" if repeat == 1 else f"{name:<24} r{round_index + 1}"
-                if fit_seeds > 1:
-                    label = f"{name:<24} f{k}"
+                label = f"{name:<24} r{round_index + 1}" if repeat > 1 else f"{name:<28}"
+                if fit_seeds > 1:  # the fit seed, and the round when there are several
+                    label = f"{name:<24} f{k}" + (f" r{round_index + 1}" if repeat > 1 else "")
                 print(
                     f"  {label} {result.nats:7.3f} ± {result.stderr:.3f} nats  "
                     f"{result.fit_steps:5d} steps (kept {result.best_step:5d})  {seconds:7.1f} s",
