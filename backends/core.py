@@ -113,8 +113,11 @@ def interval_log_mass(low: Array, high: Array, log_ndtr: Callable[[Array], Array
     xp = array_namespace(low, high)
     mirror = low > 0
     low, high = xp.where(mirror, -high, low), xp.where(mirror, -low, high)
-    log_high = log_ndtr(high)
-    return log_high + xp.log(-xp.expm1(log_ndtr(low) - log_high))
+    # both bounds through one call: on a CPU, XLA runs each of log_ndtr's many small kernels
+    # at a fixed cost, and one call on the pair took about a quarter off a head step of the
+    # image fit (measured; docs/evaluation.md, "Is it converged?")
+    log_high, log_low = log_ndtr(xp.stack([high, low]))
+    return log_high + xp.log(-xp.expm1(log_low - log_high))
 
 
 def gaussian_kl(mean_p: Array, log_std_p: Array, mean_q: Array, log_std_q: Array) -> Array:
