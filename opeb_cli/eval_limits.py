@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+import tempfile
 from pathlib import Path
 
 from environments import Environment
@@ -100,3 +101,19 @@ def check_dump_path(path: Path) -> None:
         raise EvalInputError(f"--dump {path} cannot be created: {parent} is not a folder")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise EvalInputError(f"--dump {path} cannot be created: {parent} is not writable")
+    _probe_write(path, parent)
+
+
+def _probe_write(path: Path, parent: Path) -> None:
+    """Open ``path`` for appending (it exists) or create and remove a file in ``parent`` (its
+    nearest folder that exists): the permission bits do not tell, e.g. for root on a read-only
+    file system or in ``/proc``, so only a write does."""
+    try:
+        if path.exists():
+            path.open("ab").close()  # appends nothing: the file is left as it was
+        else:
+            with tempfile.NamedTemporaryFile(dir=parent, prefix=".opeb-dump-probe-"):
+                pass
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise EvalInputError(f"--dump {path} cannot be written ({reason})") from None

@@ -75,6 +75,11 @@ def test_the_memory_bound_follows_the_observation_size() -> None:
     [
         (lambda folder: folder, "is a folder"),
         (lambda folder: _file(folder / "plain") / "samples.npz", "is not a folder"),
+        # writable by its permission bits for root, yet no file can be made there
+        pytest.param(
+            lambda folder: Path("/proc/opeb-samples.npz"), "cannot be written",
+            marks=pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="no /proc"),
+        ),
     ],
 )
 def test_an_unwritable_dump_is_refused_before_the_evaluation(
