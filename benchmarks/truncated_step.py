@@ -55,16 +55,17 @@ def log_density(params: Any, x: Any, u: Any, loss: str) -> Any:
     from jax.scipy.special import log_ndtr
 
     mean, log_std = core.gaussian_head(core.mlp_apply(params, x, "relu"))
-    gaussian = core.gaussian_log_prob(u, mean, log_std)
     if loss == "gaussian":
-        return gaussian
+        return core.gaussian_log_prob(u, mean, log_std)
+    if loss == "truncated":  # the fit's own density
+        return core.truncated_gaussian_log_prob(u, mean, log_std, HALF_WIDTH, log_ndtr)
     inv_std = jnp.exp(-log_std)
     low, high = (-HALF_WIDTH - mean) * inv_std, (HALF_WIDTH - mean) * inv_std
-    interval = core.interval_log_mass if loss == "truncated" else two_call_interval_log_mass
-    return gaussian - jnp.sum(interval(low, high, log_ndtr), axis=-1)
+    mass = jnp.sum(two_call_interval_log_mass(low, high, log_ndtr), axis=-1)
+    return core.gaussian_log_prob(u, mean, log_std) - mass
 
 
-def make_run(loss: str, x: Any, u: Any) -> Callable[[Any, Any, Any], Any]:
+def make_run(loss: str, x: Any, u: Any) -> Callable[[Any, Any], Any]:
     """A jitted scan of Adam steps on ``loss`` over minibatches of ``x``, ``u``."""
     import jax
     import jax.numpy as jnp
@@ -83,7 +84,7 @@ def make_run(loss: str, x: Any, u: Any) -> Callable[[Any, Any, Any], Any]:
     def run(params: Any, state: Any, indices: Any) -> Any:
         return jax.lax.scan(step, (params, state), indices)[0]
 
-    return lambda params, indices, _: run(params, optimizer.init(params), indices)
+    return lambda params, indices: run(params, optimizer.init(params), indices)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -110,12 +111,12 @@ def main(argv: list[str] | None = None) -> None:
     losses = ["gaussian", "truncated", "truncated, two calls"]
     runs = {loss: make_run(loss, x, u) for loss in losses}
     for run in runs.values():  # compile
-        jax.block_until_ready(run(params, indices, None))
+        jax.block_until_ready(run(params, indices))
     times: dict[str, list[float]] = {loss: [] for loss in losses}
     for _ in range(args.rounds):
         for loss, run in runs.items():
             started = time.perf_counter()
-            jax.block_until_ready(run(params, indices, None))
+            jax.block_until_ready(run(params, indices))
             times[loss].append((time.perf_counter() - started) / STEPS * 1e3)
     medians = {loss: statistics.median(values) for loss, values in times.items()}
     for loss in losses:
