@@ -1,13 +1,15 @@
-"""What one update of the ``paper`` estimator costs, by component, and what that projects to.
+"""What one update of the paper's family costs, by component, and what that projects to.
 
     python benchmarks/paper_cost.py                          # four-rooms-paper
     python benchmarks/paper_cost.py --preset qr-nav-paper --repeats 3
+    python benchmarks/paper_cost.py --preset four-rooms-pick-place-per-parameter
     python benchmarks/paper_cost.py --devices 8 --updates 800 --json out.json
 
-The paper update is one jitted function, so its components are timed by difference: beside
-the preset's update, the same update with one component's step count doubled (the persistent
-copies' ``paper.inner_steps``, the shared reward functions' ``reward.inner_steps``, the outer
-critic's ``paper.outer_steps``) is timed in the same run, alternating update by update from the
+A ``paper`` or ``per-parameter`` update is one jitted function, so its components are timed by
+difference: beside the preset's update, the same update with one component's step count doubled
+(the copies' ``paper.inner_steps`` or ``per_parameter.inner_steps``, the shared reward
+functions' ``reward.inner_steps``, and for ``paper`` the outer critic's ``paper.outer_steps``)
+is timed in the same run, alternating update by update from the
 same state (as ``benchmarks/backends.py`` does), so every variant sees the same load. A
 component's cost in the preset's update is the extra time of its doubled variant (it ran its
 steps twice), printed as measured: one cheaper than the timing noise (the spread of the
@@ -55,10 +57,16 @@ config_for, jax_update, side_by_side = (
     _helpers.side_by_side,
 )
 
-COMPONENTS = {  # name -> (config section, key): the step count doubled in its variant
-    "copies": ("paper", "inner_steps"),
-    "shared reward": ("reward", "inner_steps"),
-    "outer critic": ("paper", "outer_steps"),
+COMPONENTS = {  # estimator -> name -> (config section, key): the step count doubled in its variant
+    "paper": {
+        "copies": ("paper", "inner_steps"),
+        "shared reward": ("reward", "inner_steps"),
+        "outer critic": ("paper", "outer_steps"),
+    },
+    "per-parameter": {
+        "copies": ("per_parameter", "inner_steps"),
+        "shared reward": ("reward", "inner_steps"),
+    },
 }
 
 
@@ -67,7 +75,7 @@ def variant(preset: str, component: str | None):
     base = config_for(preset)
     if component is None:
         return base
-    section, key = COMPONENTS[component]
+    section, key = COMPONENTS[base.estimator][component]
     steps = getattr(getattr(base, section), key)
     return config_for(preset, **{section: {key: 2 * steps}})
 
@@ -92,15 +100,18 @@ def phase_one_seconds(preset: str, repeats: int) -> float:
 def measure(preset: str, repeats: int) -> dict:
     """Seconds of the preset's update, of each component in it and of phase 1."""
     base = variant(preset, None)
-    if base.estimator != "paper":
-        raise SystemExit(f"error: {preset} has estimator {base.estimator}, not paper")
+    if base.estimator not in COMPONENTS:
+        raise SystemExit(
+            f"error: {preset} has estimator {base.estimator}, not paper or per-parameter"
+        )
+    components = COMPONENTS[base.estimator]
     runs = {"update": jax_update(base)}
-    for component in COMPONENTS:
+    for component in components:
         runs[component] = jax_update(variant(preset, component))
     timed = side_by_side(runs, repeats)
     update = timed["update"]["median"]
     # as measured: a component cheaper than the timing noise can come out negative
-    parts = {name: timed[name]["median"] - update for name in COMPONENTS}
+    parts = {name: timed[name]["median"] - update for name in components}
     parts["rest"] = update - sum(parts.values())
     times = timed["update"]["times"]
     from backends.core import count_parameters
@@ -108,16 +119,21 @@ def measure(preset: str, repeats: int) -> dict:
     from opeb_cli.config import policy_sizes_of
 
     n_theta = count_parameters(policy_sizes_of(base, get_environment(base.env)))
+    section, key = components["copies"]
+    copy_steps = getattr(getattr(base, section), key)
+    n_copies = n_theta + (1 if base.estimator == "per-parameter" else 0)  # + the skill side's
     return {
         "preset": preset,
+        "estimator": base.estimator,
         "n_theta": n_theta,
+        "n_copies": n_copies,
         "repeats": repeats,
         "update_seconds": update,
         "first_call_seconds": timed["update"]["first"],
         "update_spread_seconds": max(times) - min(times),
         "components_seconds": parts,
         "phase_one_seconds": phase_one_seconds(preset, repeats),
-        "copy_step_seconds": parts["copies"] / (base.paper.inner_steps * n_theta),
+        "copy_step_seconds": parts["copies"] / (copy_steps * n_copies),
     }
 
 
@@ -147,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     result["projection"] = project(result, args.devices, updates)
     update = result["update_seconds"]
     print(
-        f"{args.preset}: |theta| {result['n_theta']} ({result['n_theta']} copies), median of "
+        f"{args.preset} ({result['estimator']}): |theta| {result['n_theta']} "
+        f"({result['n_copies']} copies), median of "
         f"{args.repeats} (seconds on this machine; first call, with compilation, "
         f"{result['first_call_seconds']:.1f} s)"
     )
