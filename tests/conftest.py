@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import atexit
 import functools
+import importlib.util
 import os
 import shutil
 import tempfile
@@ -89,6 +90,15 @@ def workdir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("OPEB_RUNS_DIR", raising=False)
     return tmp_path
+
+
+def load_script(relative: str) -> Any:
+    """The module of a script outside the packages (``diagnostics/NAME.py``), loaded by path."""
+    path = Path(__file__).resolve().parents[1] / relative
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def skillset_arrays(config: Config, seed: int = 0) -> dict[str, np.ndarray]:

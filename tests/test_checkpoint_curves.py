@@ -2,20 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[1] / "diagnostics" / "checkpoint_curves.py"
+from conftest import load_script
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("checkpoint_curves", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("diagnostics/checkpoint_curves.py")
 
 
 def _report(path: Path, checkpoint: str, skills: int, seconds: float, nats: float) -> None:

@@ -2,20 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[1] / "diagnostics" / "estimate_health.py"
+from conftest import load_script
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("estimate_health", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("diagnostics/estimate_health.py")
 
 
 def test_it_averages_each_range_and_reads_the_last_updates_kl(tmp_path: Path) -> None:
