@@ -13,7 +13,7 @@
 # 5.23 ± 1.13, and SGD with its estimate's norm held at 8 (policy.max_grad_norm) 4.371 / 2.821
 # on seeds 0 / 2; twice the candidates' spread (per_parameter.noise 0.1) 5.45 ± 2.39 over seeds
 # 0-3, half of it (0.025) 4.647 / 5.450 on seeds 0 / 1; the pathwise preset's policy.init_scale
-# 1.0 alone 3.02 ± 0.77 over seeds 0-3; 600 updates 5.51 ± 1.87 over seeds 0-3, since a run's
+# 1.0 alone 3.02 ± 0.77 over seeds 0-3; 600 updates 5.26 ± 1.72 over seeds 0-4, since a run's
 # used skill coordinates are settled by update 200 (docs/results.md, "`four-rooms-pick-place`,
 # training seeds side by side" and the section after it).
 description: Four rooms pick-and-place, the paper's per-parameter estimator (783 copies), 212 updates (about 17 minutes on 2 CPU cores beside another training).
