@@ -13,22 +13,18 @@ side. A run folder's metrics are plain JSON lines; nothing in them runs.
 
 from __future__ import annotations
 
-import json
 import statistics
 import sys
 from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from opeb_cli.metrics_log import read_records  # noqa: E402
+
 RANGES = ((1, 100), (101, 200), (201, None))  # the update ranges of the mean cosine
 COSINE_KEYS = ("gradient_cosine_vs_pathwise", "gradient_cosine_vs_copies")
 LAST = 50  # the last updates whose KL from replay is reported
-
-
-def read_rows(run: Path) -> list[dict[str, Any]]:
-    """The logged updates of ``run`` (a run folder or its ``metrics.jsonl``)."""
-    path = run / "metrics.jsonl" if run.is_dir() else run
-    with path.open(encoding="utf-8") as lines:
-        return [json.loads(line) for line in lines if line.strip()]
 
 
 def values(rows: list[dict[str, Any]], key: str, first: int, last: int | None) -> list[float]:
@@ -71,7 +67,7 @@ def main(argv: list[str] | None = None) -> None:
     if not runs:
         sys.exit("usage: python diagnostics/estimate_health.py RUN [RUN2 ...]")
     for run in runs:
-        summary = health(read_rows(run))
+        summary = health(read_records(run))
         cosine = " / ".join(_text(c) for c in summary["cosine"])
         snr = " / ".join(_text(s) for s in summary["snr"])
         kl = summary["kl_replay_last"]

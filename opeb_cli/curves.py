@@ -10,7 +10,6 @@ imported inside the functions and draws with its Agg canvas, without pyplot's gl
 
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from opeb_cli.metrics_log import METRICS, read_records
 from opeb_cli.training import RunDirError
 
-METRICS = "metrics.jsonl"
 SEED_FOLDER = re.compile(r"seed-(\d+)$")
 
 
@@ -40,16 +39,7 @@ def read_points(run_dir: Path) -> dict[int, tuple[float, float]]:
     """``{updates: (skills executed, quick nats)}`` of every record of a run with a quick check
     (a later record of the same update wins; unreadable lines are skipped)."""
     points: dict[int, tuple[float, float]] = {}
-    path = run_dir / METRICS
-    if not path.is_file():
-        return points
-    for line in path.read_text("utf-8").splitlines():
-        try:
-            row = json.loads(line)
-        except ValueError:
-            continue
-        if not isinstance(row, dict):
-            continue
+    for row in read_records(run_dir / METRICS):
         updates, skills = row.get("updates"), row.get("skills_executed")
         nats = row.get("quick_nats")
         if all(_is_number(value) for value in (updates, skills, nats)):

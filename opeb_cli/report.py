@@ -39,6 +39,7 @@ from rich.console import Console
 from opeb_cli import stats
 from opeb_cli.checkpoint import load_checkpoint
 from opeb_cli.config import Config
+from opeb_cli.metrics_log import read_records
 from opeb_cli.resolve import ConfigError
 from opeb_cli.resume import changed_keys
 
@@ -193,15 +194,8 @@ def ensure_evaluated(run_dir: Path, samples: int, console: Console) -> dict[str,
 
 def read_curve(run_dir: Path) -> list[tuple[int, float]]:
     """``(skills executed, quick nats)`` of every record of ``metrics.jsonl`` that has them."""
-    path = run_dir / "metrics.jsonl"
-    if not path.exists():
-        return []
     curve = []
-    for line in path.read_text("utf-8").splitlines():
-        try:
-            row = json.loads(line)
-        except ValueError:
-            continue
+    for row in read_records(run_dir):
         if isinstance(row.get("quick_nats"), int | float) and row.get("skills_executed"):
             curve.append((int(row["skills_executed"]), float(row["quick_nats"])))
     return curve
